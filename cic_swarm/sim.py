@@ -131,7 +131,8 @@ def _run_cic(
         for h in herders:
             h.predict(t)
         plant.step(cmd)
-        messages += 1 + N
+        if k % plant.round_every == 0:
+            messages += 1 + N  # a tick, and every herder's plan up to the next round (one command each)
         if progress is not None and k % every == 0:
             progress(k, K)
     wall = clock() - t0

@@ -21,13 +21,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, cast
 
 from cic_swarm.errors import RunError
 from cic_swarm.scenario import Scenario
 from cic_swarm.transport.bus import Bus
 from cic_swarm.transport.keys import Keys
-from cic_swarm.transport.messages import Start, Stop, WorldStatus, decode
+from cic_swarm.transport.messages import RunMode, Start, Stop, WorldStatus, decode
+from cic_swarm.world.main import REALTIME_START_LEAD_S
 
 Progress = Callable[[float, float, str], None]
 
@@ -166,7 +167,13 @@ class Supervisor:
                     else None
                 )
                 self.traffic = {"messages": 0, "bytes": 0}
-                start = Start(run=c.run, mode=c.mode, t0=time.time(), herders=list(range(c.scenario.N)))  # type: ignore[arg-type]
+                lead = REALTIME_START_LEAD_S if c.mode == "realtime" else 0.0
+                start = Start(
+                    run=c.run,
+                    mode=cast(RunMode, c.mode),
+                    t0=time.time() + lead,
+                    herders=list(range(c.scenario.N)),
+                )
                 bus.publish(self.keys.ctl_start, start.encode(), block=True)
                 self.started = True
                 summary = self._follow(bus, status_sub, stop_sub, progress)

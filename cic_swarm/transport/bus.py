@@ -351,6 +351,11 @@ class Bus(Protocol):
         timeout."""
         ...
 
+    def prepare(self, key: str) -> None:
+        """Declare the publisher of the concrete ``key`` now, so that the first :meth:`publish` on it is as
+        fast as the others (call it while joining, not in a deadline)."""
+        ...
+
     def wait_roster(self, expected: Iterable[str], timeout_s: float) -> set[str]:
         """Wait until every key of ``expected`` has a live token; return the missing ones (empty = all)."""
         ...
@@ -634,6 +639,10 @@ class InMemoryBus:
         self._check_open()
         validate_key_expr(key, wildcards=False)
         return self._network._wait_matching(key, timeout_s)
+
+    def prepare(self, key: str) -> None:
+        self._check_open()
+        validate_key_expr(key, wildcards=False)
 
     def wait_roster(self, expected: Iterable[str], timeout_s: float) -> set[str]:
         self._check_open()

@@ -178,23 +178,48 @@ def _frozen(a: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
     return a
 
 
+_EMPTY_PLAN: Final = _frozen(np.zeros((0, 2)))
+"""The plan of a command that covers its own step only (shared, read-only)."""
+
+
 def _float_array(name: str, value: object, shape: tuple[int | None, ...]) -> FloatArray:
-    """Copy ``value`` to a read-only float64 array of the given shape pattern (None = any length)."""
+    """Copy ``value`` to a read-only float64 array of the given shape pattern (None = any length).
+
+    A read-only C-contiguous float64 array (what decoding makes, or a field of another message) is taken as
+    it is, without a copy.
+    """
+    if (
+        type(value) is np.ndarray
+        and value.dtype == np.float64
+        and not value.flags.writeable
+        and value.flags.c_contiguous
+    ):
+        _check_shape(name, value, shape)
+        _check_finite(name, value)
+        return value
     raw = np.asarray(value)
     if raw.dtype.kind not in "fiu":
         raise TypeError(f"{name} must be a real numeric array, got dtype {raw.dtype}")
-    if raw.ndim != len(shape) or any(
-        want is not None and got != want for got, want in zip(raw.shape, shape, strict=True)
+    _check_shape(name, raw, shape)
+    out = np.array(raw, dtype=np.float64, copy=True)
+    _check_finite(name, out)
+    return _frozen(out)
+
+
+def _check_shape(name: str, a: np.ndarray[Any, Any], shape: tuple[int | None, ...]) -> None:
+    if a.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(a.shape, shape, strict=True)
     ):
         pattern = tuple("n" if n is None else n for n in shape)
-        raise ValueError(f"{name} must have shape {pattern}, got {raw.shape}".replace("'n'", "n"))
-    if any(n > MAX_ENTITIES * 4 for n in raw.shape):
-        raise ValueError(f"{name} shape {raw.shape} is too large")
-    out = np.array(raw, dtype=np.float64, copy=True)
-    if not np.isfinite(out).all():
-        bad = int(np.flatnonzero(~np.isfinite(out))[0])
+        raise ValueError(f"{name} must have shape {pattern}, got {a.shape}".replace("'n'", "n"))
+    if any(n > MAX_ENTITIES * 4 for n in a.shape):
+        raise ValueError(f"{name} shape {a.shape} is too large")
+
+
+def _check_finite(name: str, a: FloatArray) -> None:
+    if not np.isfinite(a).all():
+        bad = int(np.flatnonzero(~np.isfinite(a))[0])
         raise ValueError(f"{name} has a non-finite value at flat index {bad}")
-    return _frozen(out)
 
 
 def _index_array(name: str, value: object) -> IntArray:
@@ -222,12 +247,14 @@ def _sym_matrix(name: str, value: object, n: int, *, definite: bool) -> FloatArr
     A matrix that is not symmetric to 1e-9 relative is an error, not silently symmetrized.
     """
     a = _float_array(name, value, (n, n))
-    scale = max(1.0, float(np.abs(a).max(initial=0.0)))
-    if float(np.abs(a - a.T).max(initial=0.0)) > 1e-9 * scale:
-        raise ValueError(f"{name} is not symmetric (max |A - A^T| = {float(np.abs(a - a.T).max()):.3g})")
-    upper = np.triu(a)
-    out = upper + np.triu(a, 1).T
-    diag = np.diag(out)
+    if np.array_equal(a, a.T):  # exactly symmetric (always, after decoding): nothing to mirror
+        out = a
+    else:
+        scale = max(1.0, float(np.abs(a).max(initial=0.0)))
+        if float(np.abs(a - a.T).max(initial=0.0)) > 1e-9 * scale:
+            raise ValueError(f"{name} is not symmetric (max |A - A^T| = {float(np.abs(a - a.T).max()):.3g})")
+        out = np.triu(a) + np.triu(a, 1).T
+    diag = np.diagonal(out)
     if definite:
         if np.any(diag <= 0.0):
             raise ValueError(f"{name} must be positive definite (diagonal entry <= 0)")
@@ -282,7 +309,7 @@ def _unpack_sym(data: bytes, n: int) -> FloatArray:
     values = np.frombuffer(data, dtype=_F8)
     out[rows, cols] = values
     out[cols, rows] = values
-    return out
+    return _frozen(out)
 
 
 class _Reader:
@@ -659,27 +686,50 @@ class InfoPair(_Message):
 
 @dataclass(frozen=True, eq=False)
 class Command(_Message):
-    """Herder i -> world: the velocity u̇_i (m/s, (2,)) to apply from control step k."""
+    """Herder i -> world: the velocity u̇_i (m/s, (2,)) to apply at control step k, and its plan after k.
+
+    ``plan`` (h, 2) holds the commands for steps k+1 … k+h, computed ahead by the herder (h = 0: none). An
+    estimating herder learns nothing new between two communication rounds — its commands there follow from
+    its estimate and its own prediction alone — so it sends the whole stretch to the next round at once, and
+    the world applies each row at its step. A later command overrides an earlier one for the same step.
+    """
 
     TYPE: ClassVar[str] = "cmd"
     run: str
     k: int
     herder: int
     udot: FloatArray
+    plan: FloatArray = dataclasses.field(default_factory=lambda: _EMPTY_PLAN)
 
     def __post_init__(self) -> None:
         self._check_run()
         self._set("k", _int("k", self.k))
         self._set("herder", _int("herder", self.herder, hi=MAX_ENTITIES))
         self._set("udot", _float_array("udot", self.udot, (2,)))
+        if self.plan is not _EMPTY_PLAN:
+            self._set("plan", _float_array("plan", self.plan, (None, 2)))
+
+    @property
+    def steps(self) -> int:
+        """How many control steps this command covers (1 + the plan's length)."""
+        return 1 + int(self.plan.shape[0])
 
     def _wire(self) -> dict[str, Any]:
-        return {"k": self.k, "herder": self.herder, "udot": _pack_array(self.udot, _F8)}
+        return {
+            "k": self.k,
+            "herder": self.herder,
+            "udot": _pack_array(self.udot, _F8),
+            "plan": _pack_array(self.plan, _F8),
+        }
 
     @classmethod
     def _read(cls, r: _Reader, run: str) -> Command:
         return cls(
-            run=run, k=r.int_("k"), herder=r.int_("herder", hi=MAX_ENTITIES), udot=r.array("udot", _F8, 1)
+            run=run,
+            k=r.int_("k"),
+            herder=r.int_("herder", hi=MAX_ENTITIES),
+            udot=r.array("udot", _F8, 1),
+            plan=r.array("plan", _F8, 2),
         )
 
     def _check_limits(self, limits: Limits) -> None:

@@ -459,6 +459,10 @@ class ZenohBus:
         self._track(handle)
         return handle
 
+    def prepare(self, key: str) -> None:
+        validate_key_expr(key, wildcards=False)
+        self._publisher(key, False)
+
     def wait_matching(self, key: str, timeout_s: float) -> bool:
         """Wait until a subscriber matches ``key`` (polling ``matching_status.matching``)."""
         validate_key_expr(key, wildcards=False)

@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from cic_swarm.transport.messages import (
     InfoPair,
     Limits,
     Measurement,
+    RunMode,
     ScenarioDoc,
     Start,
     Stop,
@@ -43,6 +44,10 @@ from cic_swarm.world.plant import Plant
 log = logging.getLogger("cic_swarm.world")
 
 MODES = ("lockstep", "realtime")
+REALTIME_START_LEAD_S = 0.5
+"""How far ahead a realtime start is scheduled (Start.t0), so that every process is in its loop at step 0."""
+MAX_START_LEAD_S = 10.0
+"""A start's t0 further ahead than this is taken as this (a skewed clock must not stall the run)."""
 
 
 @dataclass(frozen=True)
@@ -78,10 +83,17 @@ class Counters:
 class World:
     """The world's step logic over a bus (kept small: the math is in Plant, the metrics in Recorder)."""
 
-    def __init__(self, config: WorldConfig, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: WorldConfig,
+        bus: Bus,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
         self.cfg = config
         self.bus = bus
         self.clock = clock
+        self.wall = wall  # Unix time, only to meet the start's t0
         self.sc = config.scenario()
         self.keys = Keys(config.run)
         self.limits = Limits(evaders=self.sc.M, herders=self.sc.N)
@@ -92,6 +104,7 @@ class World:
         self.alive: set[int] = set()
         self.live: set[int] = set()  # herders taking part (started and not lost)
         self.last_cmd: dict[int, Array] = {}
+        self.plans: dict[int, dict[int, Array]] = {}  # herder → step → u̇ (commands received ahead)
         self.events: list[dict[str, Any]] = []
         self.fusion_records: dict[str, list[Any]] = {
             "gaps": [],
@@ -105,6 +118,7 @@ class World:
         self.agent_missed_rounds: dict[int, int] = {}
         self._bad_logged: set[str] = set()
         self._last_status = -1e9
+        self._responded: set[int] = set()  # herders whose command came since the last tick
 
     # -- messages -------------------------------------------------------------------------------------
     def _reject(self, key: str, err: DecodeError) -> None:
@@ -166,16 +180,19 @@ class World:
             self.bus.declare_queryable(k.world_scenario, lambda _q: doc),
             self.bus.declare_token(k.alive_world),
         ):
+            for key in [k.world_tick, k.world_status] + [k.herder_meas(i) for i in range(self.sc.N)]:
+                self.bus.prepare(key)
             start = self._wait_start()
             self.live = set(start.herders) & self.alive if start.herders else set(self.alive)
             missing = set(start.herders) - self.live
             if missing:
                 raise RunError(f"world: herders {sorted(missing)} are not alive at the start")
-            t0 = self.clock()
             if start.mode == "lockstep":
+                t0 = self.clock()
                 self._run_lockstep()
-            else:
-                self._run_realtime()
+            else:  # step 0 at the start's t0 (bounded): every process is in its loop by then
+                t0 = self.clock() + min(max(0.0, start.t0 - self.wall()), MAX_START_LEAD_S)
+                self._run_realtime(t0)
             wall = self.clock() - t0
             summary = self._summary(start.mode, wall)
             self._status(
@@ -204,7 +221,13 @@ class World:
                 if isinstance(msg, Stop):
                     raise RunError(f"world: stopped before the start ({msg.reason})")
             if self.cfg.autostart and expected <= self.alive:
-                start = Start(run=self.cfg.run, mode=self.cfg.mode, t0=time.time(), herders=sorted(expected))  # type: ignore[arg-type]
+                lead = REALTIME_START_LEAD_S if self.cfg.mode == "realtime" else 0.0
+                start = Start(
+                    run=self.cfg.run,
+                    mode=cast(RunMode, self.cfg.mode),
+                    t0=self.wall() + lead,
+                    herders=sorted(expected),
+                )
                 self._publish(self.keys.ctl_start, start.encode(), block=True)
                 return start
             self._status("waiting", alive=len(self.alive), expected=self.sc.N)
@@ -229,6 +252,7 @@ class World:
         x_ref, xd, _ = self.sc_refs_at(p.t)
         tick = Tick(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
         sent = self.clock()
+        self._responded = set()
         self._publish(self.keys.world_tick, tick.encode(), protocol=True)
         if p.is_round():
             for i, (idx, z) in p.measure_all(sorted(self.live)).items():
@@ -243,16 +267,14 @@ class World:
         g = self.plant.goal.group_of(self.sc.M)
         return ref[g], yd[g], ydd[g]
 
-    def _collect(
-        self, k: int, cmds: dict[int, Array], statuses: dict[int, HerderStatus], sent: float
-    ) -> None:
+    def _collect(self, k: int, statuses: dict[int, HerderStatus], sent: float) -> None:
         for key, payload in self.cmd_sub.drain():
             try:
                 c = decode(payload, run=self.cfg.run, expect=Command, limits=self.limits)
             except DecodeError as e:
                 self._reject(key, e)
                 continue
-            self._on_command(c, cmds, k, sent)
+            self._on_command(c, k, sent)
         for key, payload in self.status_sub.drain():
             try:
                 s = decode(payload, run=self.cfg.run, expect=HerderStatus, limits=self.limits)
@@ -268,14 +290,33 @@ class World:
                 continue
             self.count.messages += 1
 
-    def _on_command(self, c: Command, cmds: dict[int, Array], k: int, sent: float) -> None:
-        if c.k == k and c.herder in self.live:
-            if c.herder not in cmds:
-                self.count.lateness_ms.append((self.clock() - sent) * 1e3)
-                self.count.messages += 1
-            cmds[c.herder] = np.asarray(c.udot, dtype=float)
-        elif c.k < k:
+    def _on_command(self, c: Command, k: int, sent: float) -> None:
+        """File a command's steps (its own and its plan's) from the open step k on; count latency (from the
+        last tick to each herder's next command) and lateness.
+
+        A command that starts before step k arrived late: it is counted, and only its rows for steps >= k
+        are kept (the plan part may still be useful).
+        """
+        if c.herder not in self.live:
+            return
+        if c.k < k:
             self.count.late_commands += 1
+        else:
+            self.count.messages += 1
+        if c.herder not in self._responded:  # the herder's first command since the last tick
+            self._responded.add(c.herder)
+            self.count.lateness_ms.append((self.clock() - sent) * 1e3)
+        plan = self.plans.setdefault(c.herder, {})
+        plan[c.k] = c.udot
+        for j, row in enumerate(c.plan, start=c.k + 1):
+            plan[j] = row
+        if c.k < k:
+            for j in range(c.k, k):
+                plan.pop(j, None)
+
+    def _covered(self, i: int, k: int) -> bool:
+        """Whether herder i's command for step k is in."""
+        return k in self.plans.get(i, ())
 
     def _on_status(self, st: HerderStatus, statuses: dict[int, HerderStatus], k: int) -> None:
         self.agent_rejected[st.herder] = max(self.agent_rejected.get(st.herder, 0), st.rejected)
@@ -310,34 +351,44 @@ class World:
             self.fusion_records["solve_ms"].append(st.solve_ms)
             self.fusion_records["neighbours"].append(len(st.neighbours))
 
-    def _step(self, cmds: dict[int, Array]) -> None:
+    def _step(self) -> None:
+        """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
+        k = self.plant.k
         udot = np.zeros((self.sc.N, 2))
         for i in range(self.sc.N):
             if i in self.live:
-                c = cmds.get(i, self.last_cmd.get(i))
+                c = self.plans.get(i, {}).pop(k, None)
+                if c is None:
+                    c = self.last_cmd.get(i)
                 if c is not None:
                     udot[i] = c
                     self.last_cmd[i] = c
         self.plant.step(udot)  # lost herders (and never-heard ones) stand still
 
     def _run_lockstep(self) -> None:
+        """Per step k: publish tick k unless every live herder's command for k is already in (planned ahead
+        at the last round), wait for the missing commands (and the round statuses), integrate."""
         K = self.sc.steps
         for k in range(K + 1):
             self.rec.record(k, self.plant.x, self.plant.u, self.plant.goal)
             self._poll_liveness()
             self._check_stop()
-            sent = self._publish_tick()
-            cmds: dict[int, Array] = {}
             statuses: dict[int, HerderStatus] = {}
+            self._collect(k, statuses, self.clock())
             need_cmd = k < K
             need_status = self.erec is not None and self.plant.is_round(k)
+            if need_cmd and not need_status and all(self._covered(i, k) for i in self.live):
+                self._step()  # planned ahead: no tick, no wait
+                self._status("running")
+                continue
+            sent = self._publish_tick()
             deadline = self.clock() + self.cfg.cmd_timeout_s
             while True:
-                self._collect(k, cmds, statuses, sent)
+                self._collect(k, statuses, sent)
                 waiting = {
                     i
                     for i in self.live
-                    if (need_cmd and i not in cmds) or (need_status and i not in statuses)
+                    if (need_cmd and not self._covered(i, k)) or (need_status and i not in statuses)
                 }
                 if not waiting:
                     break
@@ -351,22 +402,18 @@ class World:
                         self.cfg.cmd_timeout_s,
                     )
                     break
-                got = self.cmd_sub.recv(0.02) if need_cmd else self.status_sub.recv(0.02)
+                cmd_missing = need_cmd and any(not self._covered(i, k) for i in waiting)
+                got = self.cmd_sub.recv(0.02) if cmd_missing else self.status_sub.recv(0.02)
                 if got is not None:
-                    self._requeue(got, cmds, statuses, k, sent)
+                    self._requeue(got, statuses, k, sent)
                 self._poll_liveness()
             self._record_round(k)
             if k < K:
-                self._step(cmds)
+                self._step()
             self._status("running")
 
     def _requeue(
-        self,
-        got: tuple[str, bytes],
-        cmds: dict[int, Array],
-        statuses: dict[int, HerderStatus],
-        k: int,
-        sent: float,
+        self, got: tuple[str, bytes], statuses: dict[int, HerderStatus], k: int, sent: float
     ) -> None:
         """Handle one sample taken by a blocking recv exactly as _collect would."""
         key, payload = got
@@ -376,40 +423,44 @@ class World:
             self._reject(key, e)
             return
         if isinstance(msg, Command):
-            self._on_command(msg, cmds, k, sent)
+            self._on_command(msg, k, sent)
         elif isinstance(msg, HerderStatus):
             self._on_status(msg, statuses, k)
         elif not isinstance(msg, Command | HerderStatus):
             self._reject(key, DecodeError(f"unexpected {type(msg).__name__} on {key}"))
 
-    def _run_realtime(self) -> None:
+    def _run_realtime(self, t_start: float) -> None:
+        """Wall-clock steps: at each due time close step k-1 with the commands in by then (planned rows
+        included; a missing one is counted and the last reused), then publish tick k where a command for it
+        is still missing (and at every round tick, with the measurements)."""
         K, dt = self.sc.steps, self.sc.dt_s
-        t_start = self.clock()
-        cmds: dict[int, Array] = {}
         statuses: dict[int, HerderStatus] = {}
         sent = t_start
+        self._responded = set(self.live)  # commands before the first tick are not timed
         for k in range(K + 1):
             due = t_start + k * dt
             while (now := self.clock()) < due:  # until tick k is due, take tick k-1's commands as they come
                 got = self.cmd_sub.recv(due - now)
-                if got is not None and k > 0:
-                    self._requeue(got, cmds, statuses, k - 1, sent)
+                if got is not None:  # (before step 0: plans sent ahead of the start)
+                    self._requeue(got, statuses, max(k - 1, 0), sent)
             self.count.tick_lateness_ms.append((self.clock() - due) * 1e3)
             if k > 0:  # close tick k-1: whatever arrived by now
-                self._collect(k - 1, cmds, statuses, sent)
-                missing = {i for i in self.live if i not in cmds}
+                self._collect(k - 1, statuses, sent)
+                missing = {i for i in self.live if not self._covered(i, k - 1)}
                 self.count.missed_commands += len(missing)
-                self._step(cmds)
+                self._step()
             self.rec.record(k, self.plant.x, self.plant.u, self.plant.goal)
             self._poll_liveness()
             self._check_stop()
-            cmds, statuses = {}, {}
-            sent = self._publish_tick()
+            statuses = {}
+            self._collect(k, statuses, sent)
+            if k == K or self.plant.is_round(k) or not all(self._covered(i, k) for i in self.live):
+                sent = self._publish_tick()
             self._status("running")
         # give the last round's statuses time to come in (agents gossip after commanding in realtime)
         end = self.clock() + max(dt, 0.25)
         while self.clock() < end:
-            self._collect(K, cmds, statuses, sent)
+            self._collect(K, statuses, sent)
             time.sleep(0.001)
         for k_round in sorted(self.round_statuses):
             self._record_round(k_round)
@@ -460,12 +511,17 @@ def _pct(v: list[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
-def run_world(config: WorldConfig, bus: Bus, clock: Callable[[], float] = time.monotonic) -> dict[str, Any]:
+def run_world(
+    config: WorldConfig,
+    bus: Bus,
+    clock: Callable[[], float] = time.monotonic,
+    wall: Callable[[], float] = time.time,
+) -> dict[str, Any]:
     """Run the world of one run over ``bus`` until the end; returns the summary (also written to out_dir).
 
     On any error the world tells the run (``world/status`` state ``failed`` with the reason) before raising.
     """
-    world = World(config, bus, clock)
+    world = World(config, bus, clock, wall)
     try:
         return world.serve()
     except BaseException as e:

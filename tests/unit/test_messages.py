@@ -83,7 +83,8 @@ def all_messages(rng: np.random.Generator) -> list[Message]:
         Measurement(RUN, k=10, herder=1, indices=np.array([0, 2, 4]), z=rng.normal(size=(3, 2)), R=0.07),
         Measurement(RUN, k=10, herder=0, indices=np.zeros(0, dtype=np.int64), z=np.zeros((0, 2)), R=0.07),
         make_info(rng),
-        Command(RUN, k=3, herder=0, udot=np.array([0.1, -0.2])),
+        Command(RUN, k=3, herder=0, udot=np.array([0.1, -0.2]), plan=rng.normal(size=(9, 2))),
+        Command(RUN, k=3, herder=1, udot=np.array([0.1, -0.2])),
         HerderStatus(
             RUN,
             k=30,
@@ -383,6 +384,15 @@ MALFORMED: list[tuple[str, bytes, str]] = [
     ("array not a map", _mutated("cmd", _set("udot", [0.0, 1.0])), "expected an array map"),
     ("array map extra key", _mutated("cmd", _set_in("udot", "order", "F")), "exactly the keys"),
     ("NaN", _mutated("cmd", _nan_in("udot", math.nan)), "udot has a non-finite value"),
+    ("NaN in a plan", _mutated("cmd", _nan_in("plan", math.nan)), "plan has a non-finite value"),
+    ("inf in a plan", _mutated("cmd", _nan_in("plan", math.inf)), "plan has a non-finite value"),
+    ("plan of 1 dim", _mutated("cmd", _set_in("plan", "shape", [18])), "plan: shape must be a list of 2"),
+    (
+        "plan rows of 3",
+        _mutated("cmd", _set_in("plan", "shape", [6, 3])),
+        r"plan must have shape \(n, 2\), got \(6, 3\)",
+    ),
+    ("no plan", _mutated("cmd", _delete("plan")), "missing field 'plan'"),
     ("inf", _mutated("tick", _nan_in("u", math.inf)), "u has a non-finite value"),
     ("NaN scalar", _mutated("meas", _set("R", math.nan)), r"meas\.R: nan is not finite"),
     ("non-positive R", _mutated("meas", _set("R", 0.0)), "R=0.0 must be > 0"),
@@ -511,6 +521,16 @@ def test_invalid_run_argument_is_a_config_error() -> None:
     [
         (lambda: Command(RUN, 0, 0, np.array([1.0, 2.0, 3.0])), ValueError, r"udot must have shape \(2,\)"),
         (lambda: Command(RUN, -1, 0, np.array([1.0, 2.0])), ValueError, "k=-1 out of range"),
+        (
+            lambda: Command(RUN, 0, 0, np.zeros(2), plan=np.zeros(4)),
+            ValueError,
+            r"plan must have shape \(n, 2\)",
+        ),
+        (
+            lambda: Command(RUN, 0, 0, np.zeros(2), plan=np.zeros((40_001, 2))),
+            ValueError,
+            "plan shape .* is too large",
+        ),
         (lambda: Command(RUN, 0, True, np.array([1.0, 2.0])), TypeError, "herder must be an int"),
         (lambda: Command(RUN, 0, 0, np.array(["a", "b"])), TypeError, "real numeric"),
         (lambda: Command("bad run", 0, 0, np.array([1.0, 2.0])), ConfigError, "run id"),
@@ -643,3 +663,12 @@ def test_error_messages_name_the_field() -> None:
     payload = _mutated("herder_status", _set("trace_P", -1.0))
     with pytest.raises(DecodeError, match=re.escape("herder_status: trace_P=-1.0 must be >= 0")):
         decode(payload, run=RUN)
+
+
+def test_command_covers_its_step_and_its_plan() -> None:
+    plan = np.arange(18.0).reshape(9, 2)
+    c = Command(RUN, k=40, herder=1, udot=np.array([0.1, 0.2]), plan=plan)
+    back = decode(c.encode(), run=RUN, expect=Command, limits=Limits(evaders=M, herders=N))
+    assert back == c and back.steps == 10
+    assert np.array_equal(back.plan, plan) and not back.plan.flags.writeable
+    assert Command(RUN, k=0, herder=0, udot=np.zeros(2)).steps == 1

@@ -93,6 +93,7 @@ class Agent:
         self.meas: dict[int, Measurement] = {}
         self.limits: Limits | None = None
         self._planned_to = -1  # realtime: the last step the commands sent so far cover
+        self._own_info_key = self.keys.herder_info(self.i)
         self.host = socket.gethostname()[:64]
 
     def _reject(self, key: str, err: Exception) -> None:
@@ -151,7 +152,12 @@ class Agent:
             self._accept_pair(key, payload)
 
     def _accept_pair(self, key: str, payload: bytes) -> None:
-        """Validate one gossiped information pair and file it under its round (bad ones are rejected)."""
+        """Validate one gossiped information pair and file it under its round (bad ones are rejected).
+
+        The own pair comes back too (a Zenoh session delivers its own publications to its subscribers): it
+        is dropped by its key, undecoded — the herder keeps its own pair in the round anyway."""
+        if key == self._own_info_key:
+            return
         p = self._decode(key, payload, InfoPair)
         if not isinstance(p, InfoPair):
             return
@@ -182,6 +188,7 @@ class Agent:
             run=self.cfg.run, round=r, herder=self.i, k=k, position=pos, c=own.c, C=own.C, s=own.s, S=own.S
         )
         self.bus.publish(self.keys.herder_info(self.i), msg.encode())
+        self.pairs.setdefault(r, {})[self.i] = (own, pos, self.clock())
         assert core.est is not None
         prior = EstimateState(core.est.xi.copy(), core.est.P.copy())
         return PendingRound(r, tick, prior, own, pos, self.clock(), self.clock() + wait_s)

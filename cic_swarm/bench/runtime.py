@@ -15,7 +15,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from cic_swarm.scenario import load_scenario, loads_scenario, scenario_text
+from cic_swarm.scenario import Scenario, load_scenario, loads_scenario, scenario_text
 from cic_swarm.sim import run_sim
 
 
@@ -55,9 +55,6 @@ def cic_ring_scenario(n: int, duration_s: float) -> str:
 def run_runtime_bench(
     herder_counts: tuple[int, ...] = (3, 5, 10), duration_s: float = 10.0, console: Console | None = None
 ) -> list[dict[str, Any]]:
-    from cic_swarm.supervisor import UpConfig, run_up
-    from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
-
     console = console or Console()
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="cic-bench-") as tmp:
@@ -73,25 +70,21 @@ def run_runtime_bench(
                 "sim_rtf": sim["real_time_factor"],
             }
             for mode in ("lockstep", "realtime"):
+                # Timed without the traffic counter (a subscriber to every key, in this process, that would
+                # compete for the same 2 cores); the wire traffic comes from a second, counted lockstep run.
                 console.print(f"[bold]{n} herders[/bold]: up --mode {mode} …")
-                cfg = UpConfig(
-                    scenario_ref=str(path),
-                    scenario=sc,
-                    out_dir=Path(tmp) / f"{n}-{mode}",
-                    mode=mode,
-                    count_traffic=True,
-                )
-                s = run_up(
-                    cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c))), loopback_endpoint()
-                )
+                s = _up(path, sc, Path(tmp) / f"{n}-{mode}", mode, count_traffic=False)
+                if mode == "lockstep":
+                    console.print(f"[bold]{n} herders[/bold]: up --mode lockstep, counting the traffic …")
+                    counted = _up(path, sc, Path(tmp) / f"{n}-counted", mode, count_traffic=True)
+                    traffic_wall = counted["wall_time_s"]
+                    traffic = counted["traffic"]
                 wall = s["wall_time_s"]
                 rt = s["runtime"]
                 row[mode] = {
                     "wall_s": wall,
                     "rtf": s["real_time_factor"],
                     "success": s["success"],
-                    "msg_per_s": s["traffic"]["messages"] / wall,
-                    "kib_per_s": s["traffic"]["bytes"] / wall / 1024,
                     "missed_commands": rt["missed_commands"],
                     "missed_rounds": rt["missed_rounds"],
                     "latency_p50_ms": rt["command_latency_ms_p50"],
@@ -105,9 +98,20 @@ def run_runtime_bench(
                 }
                 if mode == "lockstep":
                     row["ratio_lockstep_over_sim"] = wall / sim["wall_time_s"]
+                    row[mode]["msg_per_s"] = traffic["messages"] / traffic_wall
+                    row[mode]["kib_per_s"] = traffic["bytes"] / traffic_wall / 1024
+                    row[mode]["msg_per_sim_s"] = traffic["messages"] / duration_s
             rows.append(row)
     console.print(render_runtime_tables(rows, duration_s))
     return rows
+
+
+def _up(path: Path, sc: Scenario, out: Path, mode: str, *, count_traffic: bool) -> dict[str, Any]:
+    from cic_swarm.supervisor import UpConfig, run_up
+    from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
+
+    cfg = UpConfig(scenario_ref=str(path), scenario=sc, out_dir=out, mode=mode, count_traffic=count_traffic)
+    return run_up(cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c))), loopback_endpoint())
 
 
 def _f(v: Any, fmt: str = ".1f") -> str:
@@ -124,6 +128,7 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
         "lockstep × real time",
         "msg/s",
         "KiB/s",
+        "msgs per simulated s",
         "realtime: cmd latency p50/p99 [ms]",
         "tick lateness p50/p99 [ms]",
         "missed cmds",
@@ -141,6 +146,7 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
             _f(lk["rtf"], ".1f") + "×",
             _f(lk["msg_per_s"], ".0f"),
             _f(lk["kib_per_s"], ".0f"),
+            _f(lk["msg_per_sim_s"], ".0f"),
             f"{_f(rt['latency_p50_ms'])} / {_f(rt['latency_p99_ms'])}",
             f"{_f(rt['tick_late_p50_ms'])} / {_f(rt['tick_late_p99_ms'])}",
             f"{rt['missed_commands']} / {rt['commands']}",

@@ -45,6 +45,7 @@ from typing import Any, ClassVar, Final, Literal, TypeAlias, TypeVar, cast, over
 import msgpack
 import numpy as np
 import numpy.typing as npt
+from scipy.linalg.lapack import dpotrf as _potrf
 
 from cic_swarm.errors import ConfigError, DecodeError
 from cic_swarm.transport.keys import validate_run
@@ -254,17 +255,20 @@ def _sym_matrix(name: str, value: object, n: int, *, definite: bool) -> FloatArr
         if float(np.abs(a - a.T).max(initial=0.0)) > 1e-9 * scale:
             raise ValueError(f"{name} is not symmetric (max |A - A^T| = {float(np.abs(a - a.T).max()):.3g})")
         out = np.triu(a) + np.triu(a, 1).T
+    _check_definite(name, out, definite=definite)
+    return _frozen(out)
+
+
+def _check_definite(name: str, out: FloatArray, *, definite: bool) -> None:
     diag = np.diagonal(out)
     if definite:
         if np.any(diag <= 0.0):
             raise ValueError(f"{name} must be positive definite (diagonal entry <= 0)")
-        try:
-            np.linalg.cholesky(out)
-        except np.linalg.LinAlgError:
-            raise ValueError(f"{name} must be positive definite (Cholesky failed)") from None
+        _factor, info = _potrf(out, lower=True, clean=False)  # LAPACK directly: no wrapper, no copy back
+        if info != 0:
+            raise ValueError(f"{name} must be positive definite (Cholesky failed)")
     elif np.any(diag < 0.0):
         raise ValueError(f"{name} must be positive semi-definite (negative diagonal entry)")
-    return _frozen(out)
 
 
 def _detail(name: str, value: object) -> dict[str, DetailValue]:
@@ -303,10 +307,27 @@ def _pack_sym(a: FloatArray) -> dict[str, Any]:
     return {"dtype": _F8, "sym": n, "data": np.ascontiguousarray(a[rows, cols], dtype=_F8).tobytes()}
 
 
+@functools.lru_cache(maxsize=16)
+def _tri_map(n: int) -> IntArray:
+    """(n, n) indices into the packed upper triangle: A = packed[_tri_map(n)] is the mirrored matrix."""
+    rows, cols = _triu(n)
+    out = np.empty((n, n), dtype=np.intp)
+    idx = np.arange(rows.size, dtype=np.intp)
+    out[rows, cols] = idx
+    out[cols, rows] = idx
+    return _frozen(out)
+
+
+_TRI_MAP_MAX = 512
+"""Largest order whose index map is cached (an n² map; larger matrices are mirrored in place)."""
+
+
 def _unpack_sym(data: bytes, n: int) -> FloatArray:
+    values = np.frombuffer(data, dtype=_F8)
+    if n <= _TRI_MAP_MAX:
+        return _frozen(values[_tri_map(n)])  # one gather, exactly symmetric
     rows, cols = _triu(n)
     out = np.zeros((n, n), dtype=np.float64)
-    values = np.frombuffer(data, dtype=_F8)
     out[rows, cols] = values
     out[cols, rows] = values
     return _frozen(out)
@@ -664,17 +685,36 @@ class InfoPair(_Message):
 
     @classmethod
     def _read(cls, r: _Reader, run: str) -> InfoPair:
-        return cls(
-            run=run,
-            round=r.int_("round"),
-            herder=r.int_("herder", hi=MAX_ENTITIES),
-            k=r.int_("k"),
-            position=r.array("position", _F8, 1),
-            c=r.array("c", _F8, 1),
-            C=r.sym("C"),
-            s=r.array("s", _F8, 1),
-            S=r.sym("S"),
-        )
+        # The hot path of every round (each herder decodes every pair, the world too): the reader has made
+        # read-only float64 arrays and exactly symmetric matrices, so only what they cannot guarantee is
+        # checked here — the same checks, in the same order and words, as the constructor.
+        msg = object.__new__(cls)
+        msg._set("run", run)
+        msg._set("round", r.int_("round"))
+        msg._set("herder", r.int_("herder", hi=MAX_ENTITIES))
+        msg._set("k", r.int_("k"))
+        position = r.array("position", _F8, 1)
+        _check_shape("position", position, (2,))
+        _check_finite("position", position)
+        c = r.array("c", _F8, 1)
+        _check_finite("c", c)
+        d = c.shape[0]
+        if d < 4 or d % 2:
+            raise ValueError(f"c has length {d}: the state dimension d = 2M + 2N must be even and >= 4")
+        C = r.sym("C")
+        _check_shape("C", C, (d, d))
+        _check_finite("C", C)
+        _check_definite("C", C, definite=False)
+        s = r.array("s", _F8, 1)
+        _check_shape("s", s, (d,))
+        _check_finite("s", s)
+        S = r.sym("S")
+        _check_shape("S", S, (d, d))
+        _check_finite("S", S)
+        _check_definite("S", S, definite=True)
+        for name, value in (("position", position), ("c", c), ("C", C), ("s", s), ("S", S)):
+            msg._set(name, value)
+        return msg
 
     def _check_limits(self, limits: Limits) -> None:
         _limit(self.TYPE, "herder", self.herder, limits.herders, "N herders")

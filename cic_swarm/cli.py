@@ -496,6 +496,9 @@ def bench_dkf(
 def bench_runtime(
     herders: Annotated[str, typer.Option(help="Comma-separated herder counts.")] = "3,5,10",
     duration: Annotated[float, typer.Option(min=0.5, help="Simulated seconds per run.")] = 10.0,
+    repeat: Annotated[
+        int, typer.Option(min=1, help="Timed runs per mode and herder count; the median run is reported.")
+    ] = 1,
 ) -> None:
     """sim vs lockstep `up` (wall time, ratio, messages and bytes per second) and realtime lateness, 3/5/10 herders."""
     from cic_swarm.bench.runtime import run_runtime_bench
@@ -505,7 +508,7 @@ def bench_runtime(
             counts = tuple(int(v) for v in herders.split(","))
         except ValueError:
             raise ConfigError(f"--herders: expected comma-separated integers, got {herders!r}") from None
-        run_runtime_bench(counts, duration, console)
+        run_runtime_bench(counts, duration, console, repeat)
         return 0
 
     _guard(go)

@@ -53,8 +53,16 @@ def cic_ring_scenario(n: int, duration_s: float) -> str:
 
 
 def run_runtime_bench(
-    herder_counts: tuple[int, ...] = (3, 5, 10), duration_s: float = 10.0, console: Console | None = None
+    herder_counts: tuple[int, ...] = (3, 5, 10),
+    duration_s: float = 10.0,
+    console: Console | None = None,
+    repeat: int = 1,
 ) -> list[dict[str, Any]]:
+    """``repeat`` timed runs of each mode per herder count; the median run is reported — by wall time in
+    lockstep, by missed commands in realtime; the upper median for an even count — and the lockstep cell shows
+    the range over all runs."""
+    if repeat < 1:
+        raise ValueError(f"repeat must be >= 1, got {repeat}")
     console = console or Console()
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="cic-bench-") as tmp:
@@ -72,8 +80,13 @@ def run_runtime_bench(
             for mode in ("lockstep", "realtime"):
                 # Timed without the traffic counter (a subscriber to every key, in this process, that would
                 # compete for the same 2 cores); the wire traffic comes from a second, counted lockstep run.
-                console.print(f"[bold]{n} herders[/bold]: up --mode {mode} …")
-                s = _up(path, sc, Path(tmp) / f"{n}-{mode}", mode, count_traffic=False)
+                runs = []
+                for r in range(repeat):
+                    console.print(f"[bold]{n} herders[/bold]: up --mode {mode} ({r + 1}/{repeat}) …")
+                    runs.append(_up(path, sc, Path(tmp) / f"{n}-{mode}-{r}", mode, count_traffic=False))
+                key = "wall_time_s" if mode == "lockstep" else "missed_commands"
+                runs.sort(key=lambda x: x[key] if mode == "lockstep" else x["runtime"][key])
+                s = runs[len(runs) // 2]
                 if mode == "lockstep":
                     console.print(f"[bold]{n} herders[/bold]: up --mode lockstep, counting the traffic …")
                     counted = _up(path, sc, Path(tmp) / f"{n}-counted", mode, count_traffic=True)
@@ -95,6 +108,8 @@ def run_runtime_bench(
                     "gossip_age_p99_ms": rt["gossip_age_ms_p99"],
                     "final_error_max_m": s["final_error_max_m"],
                     "commands": sc.steps * n,
+                    "repeat": repeat,
+                    "rtf_all": [x["real_time_factor"] for x in runs],
                 }
                 if mode == "lockstep":
                     row["ratio_lockstep_over_sim"] = wall / sim["wall_time_s"]
@@ -143,7 +158,13 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
             _f(r["sim_wall_s"], ".2f"),
             _f(lk["wall_s"], ".2f"),
             _f(r["ratio_lockstep_over_sim"], ".1f") + "×",
-            _f(lk["rtf"], ".1f") + "×",
+            _f(lk["rtf"], ".1f")
+            + "×"
+            + (
+                f" ({min(lk['rtf_all']):.1f}–{max(lk['rtf_all']):.1f})"
+                if len(lk.get("rtf_all", [])) > 1
+                else ""
+            ),
             _f(lk["msg_per_s"], ".0f"),
             _f(lk["kib_per_s"], ".0f"),
             _f(lk["msg_per_sim_s"], ".0f"),

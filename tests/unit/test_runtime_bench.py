@@ -1,0 +1,57 @@
+"""The runtime benchmark's table and argument checks (the runs themselves are exercised by tests/system)."""
+
+from __future__ import annotations
+
+import pytest
+from rich.console import Console
+
+from cic_swarm.bench.runtime import cic_ring_scenario, render_runtime_tables, run_runtime_bench
+from cic_swarm.scenario import loads_scenario
+
+
+def _mode(rtf: float, **extra: object) -> dict[str, object]:
+    row: dict[str, object] = {
+        "wall_s": 10.0 / rtf,
+        "rtf": rtf,
+        "latency_p50_ms": 10.0,
+        "latency_p99_ms": 30.0,
+        "tick_late_p50_ms": 0.1,
+        "tick_late_p99_ms": 3.0,
+        "missed_commands": 0,
+        "commands": 5000,
+        "missed_rounds": 0,
+        "gossip_age_p50_ms": 5.0,
+        "gossip_age_p99_ms": None,
+    }
+    row.update(extra)
+    return row
+
+
+def test_table_shows_the_median_run_and_the_range() -> None:
+    rows = [
+        {
+            "herders": 5,
+            "sim_wall_s": 0.5,
+            "ratio_lockstep_over_sim": 2.8,
+            "lockstep": _mode(
+                7.2, rtf_all=[6.9, 7.2, 7.5], msg_per_s=1400.0, kib_per_s=1600.0, msg_per_sim_s=212.0
+            ),
+            "realtime": _mode(1.0),
+        }
+    ]
+    console = Console(record=True, width=300)
+    console.print(render_runtime_tables(rows, 10.0))
+    text = console.export_text()
+    assert "7.2× (6.9–7.5)" in text and "0 / 5000" in text and "5.0 / —" in text
+
+
+def test_ring_scenarios_are_valid_and_the_paper_case_is_the_paper() -> None:
+    for n in (3, 10):
+        sc = loads_scenario(cic_ring_scenario(n, 2.0), f"ring-{n}")
+        assert sc.N == n and sc.M == n and sc.duration_s == 2.0 and sc.estimation is not None
+    assert loads_scenario(cic_ring_scenario(5, 3.0), "p").name == "paper-cic-5x5-inverse"
+
+
+def test_repeat_must_be_positive() -> None:
+    with pytest.raises(ValueError, match="repeat must be >= 1"):
+        run_runtime_bench((3,), 1.0, repeat=0)

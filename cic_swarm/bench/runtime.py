@@ -110,6 +110,9 @@ def run_runtime_bench(
                     "commands": sc.steps * n,
                     "repeat": repeat,
                     "rtf_all": [x["real_time_factor"] for x in runs],
+                    "tick_late_p99_all": [x["runtime"]["tick_lateness_ms_p99"] for x in runs],
+                    "missed_commands_all": [x["runtime"]["missed_commands"] for x in runs],
+                    "missed_rounds_all": [x["runtime"]["missed_rounds"] for x in runs],
                 }
                 if mode == "lockstep":
                     row["ratio_lockstep_over_sim"] = wall / sim["wall_time_s"]
@@ -129,6 +132,15 @@ def _up(path: Path, sc: Scenario, out: Path, mode: str, *, count_traffic: bool) 
     return run_up(cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c))), loopback_endpoint())
 
 
+def _worst(row: dict[str, Any], key: str) -> str:
+    """ " (worst: X)" over the repeated runs, when there were several."""
+    values = [v for v in row.get(key, []) if v is not None]
+    if len(values) < 2:
+        return ""
+    worst = max(values)
+    return f" (worst {worst:.1f})" if isinstance(worst, float) else f" (worst {worst})"
+
+
 def _f(v: Any, fmt: str = ".1f") -> str:
     return "—" if v is None else format(v, fmt)
 
@@ -144,7 +156,7 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
         "msg/s",
         "KiB/s",
         "msgs per simulated s",
-        "realtime: cmd latency p50/p99 [ms]",
+        "realtime: tick → next cmd p50/p99 [ms]",
         "tick lateness p50/p99 [ms]",
         "missed cmds",
         "missed rounds",
@@ -169,9 +181,9 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
             _f(lk["kib_per_s"], ".0f"),
             _f(lk["msg_per_sim_s"], ".0f"),
             f"{_f(rt['latency_p50_ms'])} / {_f(rt['latency_p99_ms'])}",
-            f"{_f(rt['tick_late_p50_ms'])} / {_f(rt['tick_late_p99_ms'])}",
-            f"{rt['missed_commands']} / {rt['commands']}",
-            str(rt["missed_rounds"]),
+            f"{_f(rt['tick_late_p50_ms'])} / {_f(rt['tick_late_p99_ms'])}" + _worst(rt, "tick_late_p99_all"),
+            f"{rt['missed_commands']} / {rt['commands']}" + _worst(rt, "missed_commands_all"),
+            str(rt["missed_rounds"]) + _worst(rt, "missed_rounds_all"),
             f"{_f(rt['gossip_age_p50_ms'])} / {_f(rt['gossip_age_p99_ms'])}",
         )
     return t

@@ -106,6 +106,10 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path: Path) -> None:
     assert s["estimation"]["rmse_evaders_m"] < 0.2646
     for key in ("command_latency_ms_p99", "tick_lateness_ms_p99", "missed_commands", "missed_rounds"):
         assert s["runtime"][key] is not None
+    # structure, not timing: commands travel as plans (one per herder and round, plus round 0's sent ahead),
+    # so the world publishes ticks at round ticks only — far fewer messages than a tick and N commands per step
+    steps, n = round(s["sim_time_s"] / 0.01), s["herders"]
+    assert s["comm"]["messages"] < 0.5 * (steps + 1) * (1 + n), s["comm"]
 
 
 def test_missing_herder_is_named_after_the_roster_deadline(tmp_path: Path) -> None:

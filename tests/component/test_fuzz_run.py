@@ -98,7 +98,7 @@ def malformed(run: str, M: int, N: int, rng: np.random.Generator) -> list[bytes]
 
 
 def test_fuzzed_run_equals_clean_run() -> None:
-    toml = short("paper-cic-5x5-inverse", 1.0)
+    toml = short("paper-cic-5x5-inverse", 3.0)  # long enough for thousands of malformed messages
     sc = loads_scenario(toml, "fuzz")
     clean = run_distributed(toml, sc.N)
 

@@ -315,8 +315,8 @@ class Agent:
             if pending is not None:  # a tick while a round is open (the next round's): close it first
                 self._catch_up(core, pending, participants, K, dt, round_every)
                 pending = None
-            for j in range(next_k, tick.k):  # ticks that never arrived (realtime, DROP): predict through them
-                core.command(j * dt)
+            for j in range(next_k, tick.k if core.estimating else next_k):
+                core.command(j * dt)  # ticks that never arrived (realtime, DROP): predict through them
                 core.predict(j * dt)
             k, t = tick.k, tick.t
             truth = (np.asarray(tick.x), np.asarray(tick.u))

@@ -1,9 +1,10 @@
 """The world process: ground truth, sensors, the scenario queryable and the verdict (runtime.md §1, §4).
 
 ``run_world(config, bus, clock)`` is free of argv and of Zenoh: it talks to any :class:`Bus`. Lockstep per
-tick k: record the truth → publish ``Tick`` (and, at round ticks, every live herder's ``Measurement``) → wait
-for the ``Command`` (and ``HerderStatus``) of every live herder for tick k (bounded; a miss reuses the last
-command) → integrate. Realtime: the same on a wall-clock schedule, never waiting past the next tick.
+tick k: record the truth → unless every live herder's command for k is already in (a ``Command`` carries a
+plan of the steps after its own), publish ``Tick`` (and, at round ticks, every live herder's ``Measurement``)
+and wait for the missing commands (and the round's ``HerderStatus``; bounded, a miss reuses the last command)
+→ integrate. Realtime: the same on a wall-clock schedule, never waiting past the next tick.
 """
 
 from __future__ import annotations

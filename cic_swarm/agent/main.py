@@ -188,10 +188,11 @@ class Agent:
             run=self.cfg.run, round=r, herder=self.i, k=k, position=pos, c=own.c, C=own.C, s=own.s, S=own.S
         )
         self.bus.publish(self.keys.herder_info(self.i), msg.encode())
-        self.pairs.setdefault(r, {})[self.i] = (own, pos, self.clock())
+        now = self.clock()
+        self.pairs.setdefault(r, {})[self.i] = (own, pos, now)  # the own pair is in its round from the start
         assert core.est is not None
         prior = EstimateState(core.est.xi.copy(), core.est.P.copy())
-        return PendingRound(r, tick, prior, own, pos, self.clock(), self.clock() + wait_s)
+        return PendingRound(r, tick, prior, own, pos, now, now + wait_s)
 
     def _round_complete(self, pending: PendingRound, participants: set[int]) -> bool:
         self._drain_side()
@@ -217,7 +218,7 @@ class Agent:
                 lacking,
                 (self.clock() - pending.t_sent) * 1e3,
             )
-        got[self.i] = (pending.own, pending.position, pending.t_sent)
+        got[self.i] = (pending.own, pending.position, pending.t_sent)  # whatever else claimed this id
         pairs = {j: v[0] for j, v in got.items() if j in participants}
         positions = {j: v[1] for j, v in got.items() if j in participants}
         core.est = pending.prior
@@ -280,7 +281,7 @@ class Agent:
             # start is scheduled a little ahead), so the first round — the slowest: every herder starts it
             # cold — delays no command.
             est0 = core.est
-            rows, _ = self._plan(core, 0, min(_reach(round_every), K - 1) + 1, 0.0, dt, (sc.x0(), sc.u0()))
+            rows, _ = self._plan(core, 0, _plan_end(0, K, round_every) + 1, 0.0, dt, (sc.x0(), sc.u0()))
             core.est = est0
             self._publish_plan(core, 0, rows)
             self._planned_to = len(rows) - 1
@@ -336,7 +337,7 @@ class Agent:
                 pending = self._start_round(core, tick, k // round_every, self.cfg.realtime_round_wait_s)
                 if first and h > 1:  # and a plan from the prior, until the round's own plan comes
                     core.predict(t)
-                    steps = max(0, min(k + _reach(round_every), K - 1) - k)
+                    steps = max(0, _plan_end(k, K, round_every) - k)
                     rows, _ = self._plan(core, k + 1, steps, (k + 1) * dt, dt, truth)
                     self._publish_plan(core, k + 1, rows)
                     self._planned_to = k + len(rows)
@@ -409,7 +410,7 @@ class Agent:
         k = pending.tick.k
         truth = (np.asarray(pending.tick.x), np.asarray(pending.tick.u))
         self.bus.publish(self.keys.herder_status(self.i), self._status_msg(core, k, nees_k, age, truth))
-        steps = max(0, min(k + _reach(round_every), K - 1) - k + 1)
+        steps = max(0, _plan_end(k, K, round_every) - k + 1)
         rows, prior_next = self._plan(
             core, k, steps, pending.tick.t, dt, truth, keep_at=min(k + round_every, K)
         )
@@ -508,6 +509,11 @@ def _reach(round_every: int) -> int:
     """Realtime: how far past its round tick a herder's plan reaches — through the next round tick and half a
     round beyond it, so a next round whose fusion comes up to half a round late still delays no command."""
     return round_every + max(1, round_every // 2)
+
+
+def _plan_end(k: int, K: int, round_every: int) -> int:
+    """Realtime: the last step a plan made at round tick k commands (never the last tick K, which has none)."""
+    return min(k + _reach(round_every), K - 1)
 
 
 def _horizon(k: int, K: int, round_every: int) -> int:

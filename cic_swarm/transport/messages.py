@@ -259,6 +259,11 @@ def _sym_matrix(name: str, value: object, n: int, *, definite: bool) -> FloatArr
     return _frozen(out)
 
 
+def _check_state_dim(d: int) -> None:
+    if d < 4 or d % 2:
+        raise ValueError(f"c has length {d}: the state dimension d = 2M + 2N must be even and >= 4")
+
+
 def _check_definite(name: str, out: FloatArray, *, definite: bool) -> None:
     diag = np.diagonal(out)
     if definite:
@@ -660,8 +665,7 @@ class InfoPair(_Message):
         self._set("position", _float_array("position", self.position, (2,)))
         self._set("c", _float_array("c", self.c, (None,)))
         d = self.c.shape[0]
-        if d < 4 or d % 2:
-            raise ValueError(f"c has length {d}: the state dimension d = 2M + 2N must be even and >= 4")
+        _check_state_dim(d)
         self._set("C", _sym_matrix("C", self.C, d, definite=False))
         self._set("s", _float_array("s", self.s, (d,)))
         self._set("S", _sym_matrix("S", self.S, d, definite=True))
@@ -699,8 +703,7 @@ class InfoPair(_Message):
         c = r.array("c", _F8, 1)
         _check_finite("c", c)
         d = c.shape[0]
-        if d < 4 or d % 2:
-            raise ValueError(f"c has length {d}: the state dimension d = 2M + 2N must be even and >= 4")
+        _check_state_dim(d)
         C = r.sym("C")
         _check_shape("C", C, (d, d))
         _check_finite("C", C)

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from cic_swarm.core.kalman import InfoPair, check_finite, prior_information
 from cic_swarm.core.models import Array
-from cic_swarm.errors import EstimatorError
+from cic_swarm.core.errors import EstimatorError
 
 IntArray = NDArray[np.int_]
 

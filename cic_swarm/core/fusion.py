@@ -39,7 +39,7 @@ import numpy as np
 import scipy.linalg.lapack
 from numpy.typing import ArrayLike, NDArray
 
-from cic_swarm.errors import FusionError
+from cic_swarm.core.errors import FusionError
 
 Array = NDArray[np.float64]
 

@@ -19,7 +19,7 @@ import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from cic_swarm.core.fusion import FusionResult, fuse
-from cic_swarm.errors import EstimatorError
+from cic_swarm.core.errors import EstimatorError
 
 __all__ = [
     "FloatArray",

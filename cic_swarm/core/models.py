@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from cic_swarm.errors import ConfigError
+from cic_swarm.core.errors import ConfigError
 
 Array = NDArray[np.float64]
 

@@ -15,7 +15,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,7 +22,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, cast
 
-from cic_swarm.errors import RunError
+from cic_swarm.errors import DecodeError, RunError
+from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.scenario import Scenario
 from cic_swarm.transport.bus import Bus
 from cic_swarm.transport.keys import Keys
@@ -31,6 +31,9 @@ from cic_swarm.transport.messages import RunMode, Start, Stop, WorldStatus, deco
 from cic_swarm.world.main import REALTIME_START_LEAD_S
 
 Progress = Callable[[float, float, str], None]
+
+_EXIT_POLL_S = 0.02
+"""How often a wait for a child's exit polls it (``Popen.wait`` itself polls at up to 50 ms)."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +60,18 @@ class Child:
 
 
 class Supervisor:
-    def __init__(self, cfg: UpConfig, make_bus: Callable[[list[str]], Bus], router_endpoint: str) -> None:
+    """Starts, follows and stops the children of one run. Every wait and deadline is on ``clock``
+    (default :class:`~cic_swarm.runtime.clock.WallClock`); waits inside the bus are the bus's own."""
+
+    def __init__(
+        self,
+        cfg: UpConfig,
+        make_bus: Callable[[list[str]], Bus],
+        router_endpoint: str,
+        clock: Clock | None = None,
+    ) -> None:
         self.cfg = cfg
+        self.clock: Clock = clock if clock is not None else WallClock()
         self.make_bus = make_bus
         self.router = router_endpoint
         self.children: list[Child] = []
@@ -92,17 +105,18 @@ class Supervisor:
 
     def open_bus(self, timeout_s: float = 20.0) -> Bus:
         """Our own session on the router, retried until the router child listens (bounded)."""
-        deadline = time.monotonic() + timeout_s
+        clock = self.clock
+        deadline = clock.now() + timeout_s
         while True:
             try:
                 return self.make_bus([self.router])
             except RunError:
                 self._check_children()
-                if time.monotonic() >= deadline:
+                if clock.now() >= deadline:
                     raise RunError(
                         f"the router did not come up on {self.router} within {timeout_s:g} s"
                     ) from None
-                time.sleep(0.1)
+                clock.sleep_until(clock.now() + 0.1)
 
     def start_children(self) -> None:
         c = self.cfg
@@ -121,20 +135,30 @@ class Supervisor:
                 tail = ch.log.read_text(errors="replace").strip().splitlines()[-3:]
                 raise RunError(f"the {ch.role} process exited with code {code}: {' | '.join(tail)}")
 
+    def _wait_exit(self, proc: subprocess.Popen[bytes], deadline: float) -> bool:
+        """Wait on the clock until ``proc`` has exited (and is reaped) or ``deadline``; whether it exited."""
+        clock = self.clock
+        while proc.poll() is None:
+            now = clock.now()
+            if now >= deadline:
+                return False
+            clock.sleep_until(min(deadline, now + _EXIT_POLL_S))
+        return True
+
     def stop_children(self, grace_s: float = 2.0) -> None:
         alive = [ch for ch in self.children if ch.proc.poll() is None]
         for ch in alive:
             with contextlib.suppress(ProcessLookupError):
                 ch.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
+        deadline = self.clock.now() + grace_s
         for ch in alive:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                ch.proc.wait(max(0.0, deadline - time.monotonic()))
+            self._wait_exit(ch.proc, deadline)
         for ch in alive:
             if ch.proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     ch.proc.kill()
-                ch.proc.wait(1.0)
+                if not self._wait_exit(ch.proc, self.clock.now() + 1.0):
+                    raise subprocess.TimeoutExpired(ch.proc.args, 1.0)
 
     # -- the run ----------------------------------------------------------------------------------------
     def run(self, progress: Progress | None = None) -> dict[str, Any]:
@@ -143,10 +167,11 @@ class Supervisor:
         with self.open_bus() as bus:
             self.start_children()
             expected = {self.keys.alive_world} | {self.keys.alive_herder(i) for i in range(c.scenario.N)}
-            deadline = time.monotonic() + c.roster_timeout_s
+            clock = self.clock
+            deadline = clock.now() + c.roster_timeout_s
             missing = expected
-            while time.monotonic() < deadline and missing:
-                missing = bus.wait_roster(expected, timeout_s=min(0.5, max(0.0, deadline - time.monotonic())))
+            while clock.now() < deadline and missing:
+                missing = bus.wait_roster(expected, timeout_s=min(0.5, max(0.0, deadline - clock.now())))
                 self._check_children()
                 if progress:
                     progress(
@@ -171,7 +196,7 @@ class Supervisor:
                 start = Start(
                     run=c.run,
                     mode=cast(RunMode, c.mode),
-                    t0=time.time() + lead,
+                    t0=self.clock.wall() + lead,
                     herders=list(range(c.scenario.N)),
                 )
                 bus.publish(self.keys.ctl_start, start.encode(), block=True)
@@ -190,19 +215,20 @@ class Supervisor:
 
     def _follow(self, bus: Bus, status_sub: Any, stop_sub: Any, progress: Progress | None) -> dict[str, Any]:
         c = self.cfg
+        clock = self.clock
         limit = c.run_timeout_s or max(120.0, 20.0 * c.scenario.duration_s)
-        deadline = time.monotonic() + limit
+        deadline = clock.now() + limit
         killed = False
-        last_seen = time.monotonic()
-        while time.monotonic() < deadline:
+        last_seen = clock.now()
+        while clock.now() < deadline:
             got = status_sub.recv(0.2)
             self._check_children()
             self._count_traffic()
             if got is not None:
-                last_seen = time.monotonic()
+                last_seen = clock.now()
                 try:
                     st = decode(got[1], run=c.run, expect=WorldStatus)
-                except Exception:
+                except DecodeError:  # malformed, or not of this run: skipped
                     continue
                 if progress:
                     progress(st.t, c.scenario.duration_s, st.state)
@@ -214,21 +240,19 @@ class Supervisor:
                 if st.state == "failed":
                     raise RunError(f"the world reports a failure: {dict(st.detail)}")
             for _key, payload in stop_sub.drain():
-                with contextlib.suppress(Exception):
+                with contextlib.suppress(DecodeError):
                     if decode(payload, run=c.run, expect=Stop).reason == "done":
-                        deadline = min(deadline, time.monotonic() + 5.0)
+                        deadline = min(deadline, clock.now() + 5.0)
             world = next(ch for ch in self.children if ch.role == "world")
             if world.proc.poll() == 0:
                 break
-            if time.monotonic() - last_seen > 30.0:
+            if clock.now() - last_seen > 30.0:
                 raise RunError("the world has been silent for 30 s")
         else:
             raise RunError(f"the run did not finish within {limit:g} s")
         summary_path = c.out_dir / "summary.json"
-        wait_until = time.monotonic() + 10.0
         world = next(ch for ch in self.children if ch.role == "world")
-        while time.monotonic() < wait_until and world.proc.poll() is None:
-            time.sleep(0.05)
+        self._wait_exit(world.proc, clock.now() + 10.0)
         if not summary_path.is_file():
             raise RunError(f"the world finished without writing {summary_path}")
         summary: dict[str, Any] = json.loads(summary_path.read_text(encoding="utf-8"))
@@ -245,9 +269,12 @@ def run_up(
     make_bus: Callable[[list[str]], Bus],
     router_endpoint: str,
     progress: Progress | None = None,
+    clock: Clock | None = None,
 ) -> dict[str, Any]:
-    """Run ``cfg`` end to end; always stops every child. SIGINT/SIGTERM → graceful stop, then force."""
-    sup = Supervisor(cfg, make_bus, router_endpoint)
+    """Run ``cfg`` end to end; always stops every child. SIGINT/SIGTERM → graceful stop, then force.
+
+    Every wait and deadline of the supervisor is on ``clock`` (default :class:`WallClock`)."""
+    sup = Supervisor(cfg, make_bus, router_endpoint, clock)
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     count = {"n": 0}
 

@@ -13,14 +13,15 @@ import contextlib
 import json
 import os
 import signal
+import site
 import subprocess
 import sys
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, cast
+from typing import Any, Final, cast
 
 from cic_swarm.errors import DecodeError, RunError
 from cic_swarm.runtime.clock import Clock, WallClock
@@ -34,6 +35,44 @@ Progress = Callable[[float, float, str], None]
 
 _EXIT_POLL_S = 0.02
 """How often a wait for a child's exit polls it (``Popen.wait`` itself polls at up to 50 ms)."""
+
+
+PACKAGE_ROOT: Final = Path(__file__).resolve().parents[1]
+"""The directory that holds the ``cic_swarm`` package this process runs (a checkout, or site-packages)."""
+
+
+def child_command(python: str, args: Sequence[str]) -> list[str]:
+    """The command line of a child: ``python -P -m cic_swarm.cli ARGS``.
+
+    ``-P`` (Python 3.11): do not put the working directory first on ``sys.path``, so a ``cic_swarm/`` folder
+    where ``up`` was started (a clone, or anything of that name) is never imported instead of the package the
+    supervisor runs; :func:`child_env` says where that package is. The working directory itself is kept:
+    relative scenario and output paths mean what they meant to the user.
+    """
+    return [python, "-P", "-m", "cic_swarm.cli", *args]
+
+
+def child_env(base: Mapping[str, str]) -> dict[str, str]:
+    """The environment of a child: ``base``, unbuffered output, and — unless this package is in a site
+    directory the child finds anyway — its root first on ``PYTHONPATH``, so the child imports the very code
+    of the parent, even when the parent runs from a checkout that is not installed.
+
+    Site directories are not prepended: ahead of the standard library they could shadow it (an old backport
+    such as ``dataclasses.py``). The user's own ``PYTHONPATH`` entries stay, after ours. (``-I`` would ignore
+    them, and the user site, altogether: too strong for a tool that runs in a user's environment.)
+    """
+    env = {**base, "PYTHONUNBUFFERED": "1"}
+    if not _in_site_dir(PACKAGE_ROOT):
+        theirs = [p for p in base.get("PYTHONPATH", "").split(os.pathsep) if p]
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(PACKAGE_ROOT), *(p for p in theirs if p != str(PACKAGE_ROOT))]
+        )
+    return env
+
+
+def _in_site_dir(root: Path) -> bool:
+    sites = [*site.getsitepackages(), site.getusersitepackages()]
+    return any(root == Path(s).resolve() for s in sites)
 
 
 @dataclass(frozen=True)
@@ -86,14 +125,13 @@ class Supervisor:
         logs.mkdir(parents=True, exist_ok=True)
         log = logs / f"{role}.log"
         fh = open(log, "wb")
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen(
-            [self.cfg.python, "-m", "cic_swarm.cli", *args],
+            child_command(self.cfg.python, args),
             stdout=fh,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
-            env=env,
+            env=child_env(os.environ),
         )
         fh.close()
         child = Child(role, proc, log)

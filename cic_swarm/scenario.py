@@ -22,11 +22,12 @@ import numpy as np
 
 from cic_swarm.core.control import ICGains, References
 from cic_swarm.core.herding import CentroidIC, Controller, ExactCentroidIC, Goal, IndividualIC
-from cic_swarm.core.models import Array, Cohesion, HerdModel
+from cic_swarm.core.models import EVADER_MODELS, Array, Cohesion, HerdModel, model_class
 from cic_swarm.errors import ConfigError
 
 DEFAULT_SCENARIO = "paper-cic-5x5-inverse"
-MODELS = ("inverse", "exponential")
+MODELS = EVADER_MODELS
+"""The evader models a scenario may name (the live registry of :mod:`cic_swarm.core.models`)."""
 FUSION_OBJECTIVES = ("trace_info", "trace_cov", "logdet")
 FUSION_SOLVERS = ("fast", "cvxpy")
 LINEARISATIONS = ("known_input", "full_jacobian")
@@ -45,14 +46,21 @@ class ReferenceSpec:
 
 @dataclass(frozen=True)
 class EvaderSpec:
+    """One evader: its model's registered name, that model's parameters (every declared one, defaults filled
+    in, in declaration order), start, target and optional moving reference."""
+
     model: str
-    theta: float
-    beta: float
-    tau: float
-    sigma: float
+    params: tuple[tuple[str, float], ...]
     position: tuple[float, float]
     target: tuple[float, float]
     reference: ReferenceSpec | None = None
+
+    def param(self, name: str) -> float:
+        """The value of parameter ``name`` of this evader's model (KeyError if the model has none)."""
+        for k, v in self.params:
+            if k == name:
+                return v
+        raise KeyError(f"evader model {self.model!r} has no parameter {name!r}")
 
 
 @dataclass(frozen=True)
@@ -124,14 +132,9 @@ class Scenario:
         return np.array(self.herders, dtype=float)
 
     def herd_model(self) -> HerdModel:
-        """The true (plant) model of the evaders, per evader."""
-        ev = self.evaders
-        return HerdModel(
-            theta=np.array([e.theta for e in ev]),
-            exponential=np.array([e.model == "exponential" for e in ev]),
-            beta=np.array([e.beta for e in ev]),
-            tau=np.array([e.tau for e in ev]),
-            sigma=np.array([e.sigma for e in ev]),
+        """The true (plant) model of the evaders, per evader (grouped by model)."""
+        return HerdModel.from_evaders(
+            [(e.model, dict(e.params)) for e in self.evaders],
             saturation=self.control.saturation,
             v_max=self.v_max,
             cohesion=self.cohesion,
@@ -280,12 +283,12 @@ class _Reader:
             raise self.err(key, "expected an array of tables ([[...]])")
         return [_Reader(t, f"{self._name(key)}[{i}]", self.src) for i, t in enumerate(v)]
 
-    def done(self) -> None:
+    def done(self, hint: str = "") -> None:
+        """Raise for the first key that was never read (``hint`` is appended to the message)."""
         extra = sorted(set(self.data) - self.used)
         if extra:
-            raise self.err(
-                extra[0], "unknown key" + ("" if len(extra) == 1 else f" (also: {', '.join(extra[1:])})")
-            )
+            also = "" if len(extra) == 1 else f" (also: {', '.join(extra[1:])})"
+            raise self.err(extra[0], "unknown key" + also + (f"; {hint}" if hint else ""))
 
 
 def _point(v: Any, err: Any) -> tuple[float, float]:
@@ -300,13 +303,18 @@ def _point(v: Any, err: Any) -> tuple[float, float]:
     return (float(v[0]), float(v[1]))
 
 
+def _model_hint(model: str) -> str:
+    """What an evader of ``model`` takes besides model/position/target/reference (for unknown-key errors)."""
+    return f"model {model!r} takes {model_class(model).param_names()}"
+
+
 def _evader(r: _Reader, default_model: str = "inverse") -> EvaderSpec:
-    model = r.string("model", default_model, choices=MODELS)
-    defaults = {"inverse": 1.0, "exponential": 0.5}
-    theta = r.number("theta", defaults[model], positive=True)
-    beta = r.number("beta", 0.5, positive=True)
-    tau = r.number("tau", 1.0, positive=True)
-    sigma = r.number("sigma", 2.0, positive=True)
+    """An evader table: its model (from the registry), that model's declared parameters, start and target."""
+    model = r.string("model", default_model, choices=tuple(MODELS))
+    params = tuple(
+        (p.name, r.number(p.name, p.default, positive=p.domain == "positive", nonneg=p.domain == "nonneg"))
+        for p in model_class(model).params
+    )
     position = r.point("position")
     target = r.point("target", (0.0, 0.0))
     ref = None
@@ -322,8 +330,8 @@ def _evader(r: _Reader, default_model: str = "inverse") -> EvaderSpec:
             phase=ph,
         )
         rt.done()
-    r.done()
-    return EvaderSpec(model, theta, beta, tau, sigma, position, target, ref)
+    r.done(_model_hint(model))
+    return EvaderSpec(model, params, position, target, ref)
 
 
 def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
@@ -403,14 +411,16 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
                 raise cloud.err("count", f"must be ≥ 1, got {count}")
             mean = np.array(cloud.point("mean"))
             std = cloud.number("std_m", 1.0, positive=True)
-            proto = {k: cloud.data[k] for k in ("model", "theta", "beta", "tau", "sigma") if k in cloud.data}
+            cloud_model = cloud.string("model", "inverse", choices=tuple(MODELS))
+            keys = ["model", *(p.name for p in model_class(cloud_model).params)]
+            proto = {k: cloud.data[k] for k in keys if k in cloud.data}
             cloud.used.update(proto)
             pts = rng.normal(mean, std, size=(count, 2))
             evaders = [
                 _evader(_Reader({**proto, "position": [float(a), float(b)]}, "herd.cloud", source))
                 for a, b in pts
             ]
-            cloud.done()
+            cloud.done(_model_hint(cloud_model))
         ht.done()
     if not evaders:
         raise top.err("evaders", "at least one evader is required ([[evaders]] or [herd.cloud])")

@@ -15,6 +15,7 @@ Controllers (all return ``(N, 2)`` herder velocities, clipped to v_max):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -150,12 +151,16 @@ class CentroidIC:
     centroid_model: HerdModel  # one inverse evader (θ_c, saturation as the plant)
     gains: ICGains
     goal: Goal
+    # G centroids after the split: G copies of centroid_model, built once
+    _repeated: dict[int, HerdModel] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def velocities(self, x: Array, u: Array, t: float) -> Array:
         self.goal.update(x, t)
         y, ref, yd, _ = self.goal.outputs(x, t)
         G = y.shape[0]
-        model = self.centroid_model if G == 1 else _repeat(self.centroid_model, G)
+        model = self.centroid_model if G == 1 else self._repeated.get(G)
+        if model is None:
+            model = self._repeated[G] = _repeat(self.centroid_model, G)
         return ic_law(model, self.gains, y, u, ref, yd)
 
 
@@ -180,14 +185,5 @@ class ExactCentroidIC:
 
 
 def _repeat(m: HerdModel, G: int) -> HerdModel:
-    r = np.repeat
-    return HerdModel(
-        theta=r(m.theta, G),
-        exponential=r(m.exponential, G),
-        beta=r(m.beta, G),
-        tau=r(m.tau, G),
-        sigma=r(m.sigma, G),
-        saturation=m.saturation,
-        v_max=m.v_max,
-        cohesion=None,
-    )
+    """Every evader of m repeated G times in a row (np.repeat order), without cohesion: G copies of a centroid."""
+    return dataclasses.replace(m.take(np.repeat(np.arange(m.M), G)), cohesion=None)

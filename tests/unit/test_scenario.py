@@ -102,6 +102,27 @@ BAD = [
     ("centroid without goal", GOOD + '\n[herd]\ncontrol = "centroid"\n', r"herd\.goal: required"),
     ("table expected", "control = 3\n" + GOOD, r"control: expected a table"),
     ("checkpoint outside", "checkpoints_s = [5.0]\n" + GOOD, r"checkpoints_s\[0\]: must lie in"),
+    (
+        "parameter of another model",
+        GOOD.replace("position = [1.0", "beta = 0.5\nposition = [1.0", 1),
+        r"t\.toml: evaders\[0\]\.beta: unknown key; model 'inverse' takes theta$",
+    ),
+    (
+        "unknown evader key",
+        GOOD.replace("position = [1.0", 'model = "exponential"\ngamma = 0.5\nposition = [1.0', 1),
+        r"evaders\[0\]\.gamma: unknown key; model 'exponential' takes theta, beta, tau, sigma$",
+    ),
+    (
+        "model parameter out of its domain",
+        GOOD.replace("position = [1.0", 'model = "exponential"\nsigma = 0.0\nposition = [1.0', 1),
+        r"evaders\[0\]\.sigma: must be > 0, got 0\.0",
+    ),
+    (
+        "cloud key of another model",
+        GOOD.split("[[evaders]]")[0]
+        + "[[herders]]\nposition = [-3.0, 0.0]\n[herd.cloud]\ncount = 2\nmean = [0.0, 0.0]\ntau = 1.0\n",
+        r"herd\.cloud\.tau: unknown key; model 'inverse' takes theta$",
+    ),
 ]
 
 
@@ -119,3 +140,24 @@ def test_missing_file_and_unknown_name(tmp_path: Path) -> None:
         load_scenario(tmp_path / "nope.toml")
     with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
         load_scenario("nope")
+
+
+def test_evader_keys_come_from_the_model_declaration() -> None:
+    """Every declared parameter is read (default when omitted), in declaration order; the herd groups by model."""
+    s = load_scenario("paper-3x3-heterogeneous")
+    assert [e.params for e in s.evaders] == [
+        (("theta", 1.0),),
+        (("theta", 1.0),),
+        (("theta", 0.5), ("beta", 0.5), ("tau", 1.0), ("sigma", 2.0)),
+    ]
+    assert s.evaders[2].param("sigma") == 2.0
+    with pytest.raises(KeyError, match="no parameter 'sigma'"):
+        s.evaders[0].param("sigma")
+    herd = s.herd_model()
+    assert [m.name for m in herd.models] == ["inverse", "exponential"]
+    assert [i.tolist() for i in herd.members or ()] == [[0, 1], [2]]
+    e = loads_scenario(GOOD.replace("position = [1.0", 'model = "exponential"\nposition = [1.0', 1), "t.toml")
+    assert dict(e.evaders[0].params) == {"theta": 0.5, "beta": 0.5, "tau": 1.0, "sigma": 2.0}
+    cloud = load_scenario("paper-massive-50x5")
+    assert {e.params for e in cloud.evaders} == {(("theta", 1.2),)}
+    assert len(cloud.herd_model().models) == 1

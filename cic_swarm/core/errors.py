@@ -4,6 +4,9 @@ They live in the core (which imports nothing else of the project); :mod:`cic_swa
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Final, Literal, get_args
+
 
 class CicError(Exception):
     """Base of every error raised on purpose by cic_swarm."""
@@ -13,8 +16,36 @@ class ConfigError(CicError, ValueError):
     """A scenario or configuration value is wrong. The message names the field (and the file)."""
 
 
+RejectReason = Literal["payload", "version", "type", "run", "field", "limits"]
+"""Why a wire message was rejected: the :attr:`DecodeError.reason` slugs (meanings in :data:`REASON_MEANINGS`)."""
+
+REASON_MEANINGS: Final[Mapping[RejectReason, str]] = {
+    "payload": "not bytes, empty, oversize, not msgpack, or not a map",
+    "version": "the version field `v` is missing, not an integer, or not this schema's",
+    "type": "an unknown message type, or not the type the key carries",
+    "run": "the message is for another run",
+    "field": "a field is missing, unknown, ill-typed, of a bad shape, non-finite, out of range or inconsistent",
+    "limits": "the message does not fit the scenario (sizes, herder ids, entity indices)",
+}
+REJECT_REASONS: Final[tuple[RejectReason, ...]] = get_args(RejectReason)
+"""Every rejection reason, in a fixed order (e.g. to count rejections by reason)."""
+
+
 class DecodeError(CicError, ValueError):
-    """A wire message could not be decoded or failed validation."""
+    """A wire message could not be decoded or failed validation.
+
+    ``reason`` is a short slug from :data:`REJECT_REASONS` saying which rule the message broke: ``payload``,
+    ``version``, ``type``, ``run``, ``field`` (the default) or ``limits`` (see :data:`REASON_MEANINGS`).
+    """
+
+    def __init__(self, message: str, reason: RejectReason = "field") -> None:
+        if reason not in REASON_MEANINGS:
+            raise ValueError(f"DecodeError reason must be one of {REJECT_REASONS}, got {reason!r}")
+        super().__init__(message)
+        self.reason: RejectReason = reason
+
+    def __reduce__(self) -> tuple[type[DecodeError], tuple[str, RejectReason]]:
+        return type(self), (str(self), self.reason)
 
 
 class EstimatorError(CicError, ArithmeticError):

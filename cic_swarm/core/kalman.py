@@ -286,6 +286,21 @@ class InfoPair:
         object.__setattr__(self, "s", s)
         object.__setattr__(self, "S", S)
 
+    @classmethod
+    def trusted(cls, c: FloatArray, C: FloatArray, s: FloatArray, S: FloatArray) -> InfoPair:
+        """An InfoPair of arrays already validated, built without any check or copy.
+
+        For arrays already validated by the caller (the wire decoder checks shapes, finiteness, symmetry and
+        definiteness before it calls this): float64, ``c``/``s`` of shape (d,), ``C``/``S`` of shape (d, d),
+        finite. Anything else breaks the invariants :meth:`__post_init__` guarantees.
+        """
+        pair = object.__new__(cls)
+        object.__setattr__(pair, "c", c)
+        object.__setattr__(pair, "C", C)
+        object.__setattr__(pair, "s", s)
+        object.__setattr__(pair, "S", S)
+        return pair
+
     @property
     def dim(self) -> int:
         """State dimension ``d``."""

@@ -52,6 +52,9 @@ RESERVED_KEYS = frozenset({"model", "position", "target", "reference"})
 JacobianFn = Callable[[Array | None], tuple[Array, Array]]
 """The second half of :meth:`EvaderModel.linearise`: row scale s (m, 2) or None → (J_xx (2m, 2), J_u (2m, 2N))."""
 
+Index = slice | NDArray[np.intp]
+"""Evaders (or stacked rows) of a group: a slice where they are consecutive (cheaper), else an index array."""
+
 
 @dataclass(frozen=True)
 class Param:
@@ -337,6 +340,45 @@ class ExponentialModel(RadialKernelModel):
         return alpha
 
 
+class _RadialGroups(RadialKernelModel):
+    """Several radial-kernel groups evaluated as one model of the whole herd (never registered).
+
+    d, r², the herder sum and the Jacobian assembly run once for all M evaders; only each group's kernel and
+    slope run on its own columns — so a heterogeneous herd of radial models costs about what a homogeneous
+    one does, instead of one full evaluation per group.
+    """
+
+    name = "radial-groups"
+    params = ()
+
+    def __init__(self, parts: Sequence[tuple[RadialKernelModel, Index]], M: int) -> None:
+        self.m = M
+        self.parts = tuple(parts)
+
+    def take(self, index: NDArray[np.intp]) -> _RadialGroups:
+        raise NotImplementedError("take the HerdModel, not its fused radial groups")
+
+    def kernel(self, r2: Array) -> tuple[Array, Array]:
+        w = np.empty_like(r2)
+        gain = np.empty((self.m, 2))
+        for model, j in self.parts:
+            w[:, j], gain[j] = model.kernel(r2[:, j])
+        return w, gain
+
+    def slope(self, r2: Array, w: Array) -> Array:
+        alpha = np.empty_like(r2)
+        for model, j in self.parts:
+            alpha[:, j] = model.slope(r2[:, j], w[:, j])
+        return alpha
+
+
+def _compact(index: NDArray[np.intp]) -> Index:
+    """``index`` as a slice when it is a run of consecutive integers, else unchanged."""
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
+
+
 # ----------------------------------------------------------------------------------------------------------
 # The herd
 
@@ -363,7 +405,9 @@ class HerdModel:
     v_max : saturation speed [m/s]; a = v_max/√2.
     cohesion : evader–evader interaction (paper eq. 11), or None.
 
-    A herd of one group in evader order (every homogeneous herd) is evaluated without any scatter.
+    A herd of one group in evader order (every homogeneous herd) is evaluated without any scatter; a herd of
+    several radial-kernel groups (:class:`RadialKernelModel`, e.g. inverse and exponential) is fused into one
+    evaluation; other mixes are evaluated group by group and scattered.
     """
 
     models: tuple[EvaderModel, ...]
@@ -373,8 +417,9 @@ class HerdModel:
     cohesion: Cohesion | None = None
     _M: int = field(init=False, repr=False)
     _members: tuple[NDArray[np.intp], ...] = field(init=False, repr=False)
-    _rows: tuple[NDArray[np.intp], ...] = field(init=False, repr=False)  # stacked rows (2j, 2j+1) per group
-    _single: EvaderModel | None = field(init=False, repr=False)  # the model of a one-group herd in order
+    _where: tuple[Index, ...] = field(init=False, repr=False)  # the members of each group, compact
+    _rows: tuple[Index, ...] = field(init=False, repr=False)  # stacked rows (2j, 2j+1) of each group, compact
+    _single: EvaderModel | None = field(init=False, repr=False)  # one model of all evaders in order, if any
 
     def __post_init__(self) -> None:
         sizes = [m.m for m in self.models]
@@ -394,9 +439,21 @@ class HerdModel:
             raise ConfigError(f"HerdModel.members must partition the evaders 0…{M - 1}")
         for i in members:
             i.setflags(write=False)
-        rows = tuple((2 * i[:, None] + np.arange(2)).reshape(-1) for i in members)
-        single = self.models[0] if len(members) == 1 and np.array_equal(members[0], np.arange(M)) else None
-        for k, v in (("_M", M), ("_members", members), ("_rows", rows), ("_single", single)):
+        where = tuple(_compact(i) for i in members)
+        rows = tuple(_compact((2 * i[:, None] + np.arange(2)).reshape(-1)) for i in members)
+        radial = [m for m in self.models if isinstance(m, RadialKernelModel)]
+        single: EvaderModel | None = None
+        if len(members) == 1 and where[0] == slice(0, M):
+            single = self.models[0]
+        elif len(radial) == len(self.models):
+            single = _RadialGroups(list(zip(radial, where, strict=True)), M)
+        for k, v in (
+            ("_M", M),
+            ("_members", members),
+            ("_where", where),
+            ("_rows", rows),
+            ("_single", single),
+        ):
             object.__setattr__(self, k, v)
 
     @property
@@ -488,8 +545,8 @@ def _herder_velocity(model: HerdModel, x: Array, u: Array) -> Array:
     if single is not None:
         return single.velocity(x, u)
     g = np.empty_like(x)
-    for m, idx in model.groups():
-        g[idx] = m.velocity(x[idx], u)
+    for m, j in zip(model.models, model._where, strict=True):
+        g[j] = m.velocity(x[j], u)
     return g
 
 
@@ -538,8 +595,8 @@ def _linearise_groups(model: HerdModel, x: Array, u: Array) -> tuple[Array, list
         return g, [jac]
     g = np.empty_like(x)
     jacs = []
-    for m, idx in model.groups():
-        g[idx], jac = m.linearise(x[idx], u)
+    for m, j in zip(model.models, model._where, strict=True):
+        g[j], jac = m.linearise(x[j], u)
         jacs.append(jac)
     return g, jacs
 
@@ -552,8 +609,8 @@ def _herder_jacobians(
         return jacs[0](D)
     M = model.M
     diag_blocks, J_u = np.empty((2 * M, 2)), np.empty((2 * M, 2 * N))
-    for jac, idx, rows in zip(jacs, model._members, model._rows, strict=True):
-        diag_blocks[rows], J_u[rows] = jac(None if D is None else D[idx])
+    for jac, j, rows in zip(jacs, model._where, model._rows, strict=True):
+        diag_blocks[rows], J_u[rows] = jac(None if D is None else D[j])
     return diag_blocks, J_u
 
 

@@ -19,6 +19,7 @@ from cic_swarm.core.models import (
     ExponentialModel,
     HerdModel,
     InverseModel,
+    JacobianFn,
     Param,
     RadialKernelModel,
     evader_jacobians,
@@ -207,19 +208,54 @@ def test_jacobian_shapes_and_layout(model_name: str) -> None:
     assert np.abs(off).max() == 0.0
 
 
-def test_grouped_herd_equals_the_one_group_fast_path() -> None:
-    """The same evaders as one group (no scatter) or as two groups of the same model (scattered)."""
+class _Unfused(EvaderModel):
+    """The inverse model behind the bare interface (not a :class:`RadialKernelModel`), so that a herd of it
+    takes the group-by-group scatter path instead of the fused radial kernels."""
+
+    name = "inverse-unfused-test"
+    params = InverseModel.params
+    theta: Array
+
+    def _prepare(self) -> None:
+        self._inner = InverseModel(self.m, theta=self.theta)
+
+    def velocity(self, x: Array, u: Array) -> Array:
+        return self._inner.velocity(x, u)
+
+    def linearise(self, x: Array, u: Array) -> tuple[Array, JacobianFn]:
+        return self._inner.linearise(x, u)
+
+
+@pytest.mark.parametrize("saturation", [False, True])
+def test_the_three_evaluation_paths_agree(saturation: bool) -> None:
+    """One group in order (no scatter), interleaved radial groups (fused kernels), other groups (scattered)."""
     rng = np.random.default_rng(5)
     x, u = spread_states(5, 3, rng)
     theta = rng.uniform(0.5, 1.5, 5)
-    coh = Cohesion(2e-4, 1.0, 1.0)
-    one = HerdModel((InverseModel(5, theta=theta),), cohesion=coh)
     a, b = np.array([3, 0, 4]), np.array([1, 2])
-    two = HerdModel((InverseModel(3, theta=theta[a]), InverseModel(2, theta=theta[b])), (a, b), cohesion=coh)
-    assert one.M == two.M == 5
-    for r1, r2 in zip(evader_jacobians(one, x, u), evader_jacobians(two, x, u), strict=True):
-        np.testing.assert_allclose(r1, r2, rtol=1e-14, atol=1e-18)
-    np.testing.assert_allclose(evader_velocity(one, x, u), evader_velocity(two, x, u), rtol=1e-14)
+
+    def herd_of(*models: EvaderModel) -> HerdModel:
+        members = None if len(models) == 1 else (a, b)
+        return HerdModel(models, members, saturation=saturation, cohesion=Cohesion(2e-4, 1.0, 1.0))
+
+    one = herd_of(InverseModel(5, theta=theta))
+    fused = herd_of(InverseModel(3, theta=theta[a]), InverseModel(2, theta=theta[b]))
+    scattered = herd_of(_Unfused(3, theta=theta[a]), _Unfused(2, theta=theta[b]))
+    assert one.M == fused.M == scattered.M == 5
+    for herd_ in (fused, scattered):
+        for r1, r2 in zip(evader_jacobians(one, x, u), evader_jacobians(herd_, x, u), strict=True):
+            np.testing.assert_allclose(r2, r1, rtol=1e-14, atol=1e-18)
+        np.testing.assert_allclose(evader_velocity(herd_, x, u), evader_velocity(one, x, u), rtol=1e-14)
+    exp = ExponentialModel(2, theta=theta[b])
+    mixed_fused = herd_of(InverseModel(3, theta=theta[a]), exp)
+    mixed_scattered = herd_of(_Unfused(3, theta=theta[a]), exp)
+    for r1, r2 in zip(
+        evader_jacobians(mixed_fused, x, u), evader_jacobians(mixed_scattered, x, u), strict=True
+    ):
+        np.testing.assert_allclose(r2, r1, rtol=1e-14, atol=1e-18)
+    _, Jx, Ju = evader_jacobians(mixed_scattered, x, u)
+    Jx_fd, Ju_fd = central_diff(mixed_scattered, x, u)
+    assert rel_err(Jx, Jx_fd) < 1e-6 and rel_err(Ju, Ju_fd) < 1e-6
 
 
 def test_take_repeats_evaders_in_order() -> None:

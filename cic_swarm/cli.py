@@ -15,6 +15,7 @@ import typer
 from rich.console import Console
 
 from cic_swarm.errors import CicError, ConfigError
+from cic_swarm.runtime.modes import MODES, get_mode
 from cic_swarm.scenario import DEFAULT_SCENARIO, embedded_scenarios, load_scenario
 
 app = typer.Typer(
@@ -135,9 +136,7 @@ def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory written b
 
 ModeOpt = Annotated[
     str,
-    typer.Option(
-        "--mode", help="lockstep (reproducible, waits for every herder) or realtime (100 Hz wall clock)."
-    ),
+    typer.Option("--mode", help="; ".join(f"{m.name}: {m.help}" for m in MODES.values()) + "."),
 ]
 RunOpt = Annotated[str, typer.Option("--run", help="Run id: several runs can share one network.")]
 ConnectOpt = Annotated[
@@ -208,8 +207,7 @@ def up(
     from cic_swarm.transport.zenoh_bus import ZenohBus, loopback_endpoint
 
     def go() -> int:
-        if mode not in ("lockstep", "realtime"):
-            raise ConfigError(f"--mode: must be lockstep or realtime, got {mode!r}")
+        get_mode(mode)  # an unknown mode is a ConfigError naming the known ones
         sc = load_scenario(scenario, seed=seed)
         out_dir = out or Path("runs") / f"{sc.name}-{mode}"
         cfg = UpConfig(

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from cic_swarm.core.estimator import stack
 from cic_swarm.core.models import Array
 from cic_swarm.scenario import Scenario
 
@@ -214,7 +215,7 @@ class EstimationRecorder:
         evaders and of the herders, and their NEES (n,); ``herders`` lists the rows' ids (default 0..n−1)."""
         r = k // self.round_every
         M2 = 2 * self.scenario.M
-        e = xi_hat - np.concatenate([x.reshape(-1), u.reshape(-1)])
+        e = xi_hat - stack(x, u)
         e2 = e * e
         rows = slice(None) if herders is None else herders
         self.rmse_x[r, rows] = np.sqrt(e2[:, :M2].sum(axis=1) / self.scenario.M)
@@ -274,22 +275,33 @@ class EstimationRecorder:
             }
 
 
-def fusion_summary(
-    solver: str,
-    objective: str,
-    gaps: list[float],
-    supports: list[int],
-    solve_ms: list[float],
-    neighbours: list[int],
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class FusionRecord:
+    """One herder's fusion of one round — the one shape fusion statistics have from the herder (its
+    ``HerderStatus``) to ``summary.json``.
+
+    gap: the certificate of optimality (co-dkf.md §4); support: weights λ_j > 1e-9; solve_ms: the solve's
+    wall time [ms]; neighbours: the size of the fusion set J_i (the herder included).
+    """
+
+    gap: float
+    support: int
+    solve_ms: float
+    neighbours: int
+
+
+def fusion_summary(solver: str, objective: str, records: list[FusionRecord]) -> dict[str, Any]:
     """``fusion.*`` keys from every herder's per-round records."""
+    gaps = [r.gap for r in records]
+    solve_ms = [r.solve_ms for r in records]
+    supports = np.array([r.support for r in records])
     return {
         "solver": solver,
         "objective": objective,
         "gap_max": float(max(gaps)) if gaps else None,
         "solve_ms_median": float(np.median(solve_ms)) if solve_ms else None,
         "solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms else None,
-        "support_le2_fraction": float(np.mean(np.array(supports) <= 2)) if supports else None,
-        "neighbours_mean": float(np.mean(neighbours)) if neighbours else None,
-        "solves": len(gaps),
+        "support_le2_fraction": float(np.mean(supports <= 2)) if records else None,
+        "neighbours_mean": float(np.mean([r.neighbours for r in records])) if records else None,
+        "solves": len(records),
     }

@@ -1,28 +1,36 @@
-"""The in-process reference run (``cic-swarm sim``): the world's plant and the herders' step logic in one
-process, in the order the distributed lockstep run executes them.
+"""The in-process reference run (``cic-swarm sim``): the world and every herder agent — the very objects a
+distributed run uses — in one process, on a virtual clock, over the in-memory network, in lockstep.
 
-With perfect information (no ``[estimation]``) every herder evaluates the same controller on the same truth,
-so the team's command is computed once and each herder applies its own row — bit-identical to N agents each
-computing it.
+There is one orchestration of a round: the lockstep mode's (:mod:`cic_swarm.runtime.modes`), driving the
+world's step logic and each agent's; one message count and one summary, the world's. ``sim`` differs from
+``cic-swarm up --mode lockstep`` only in how messages travel (as objects, not encoded: there is nobody to
+distrust in one process) and in that perfect-information herders, which all evaluate the same controller on
+the same truth, share one evaluation per tick (:class:`~cic_swarm.agent.herder.TeamCommand`).
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from cic_swarm.agent.herder import HerderCore
-from cic_swarm.core.estimator import nees
+from cic_swarm.agent.herder import HerderCore, TeamCommand
+from cic_swarm.agent.main import Agent, AgentConfig
+from cic_swarm.agent.main import subscribe as agent_subscribe
 from cic_swarm.core.models import Array
-from cic_swarm.metrics import EstimationRecorder, Recorder, fusion_summary, summarize
+from cic_swarm.metrics import Recorder
+from cic_swarm.runtime.clock import Stopwatch, VirtualClock, stopwatch
+from cic_swarm.runtime.endpoint import Endpoint
+from cic_swarm.runtime.loop import DelayModel, VirtualRun
 from cic_swarm.scenario import Scenario
-from cic_swarm.world.plant import Plant
+from cic_swarm.transport.bus import InMemoryNetwork
+from cic_swarm.world.main import World, WorldConfig
+from cic_swarm.world.main import subscribe as world_subscribe
 
 Progress = Callable[[int, int], None]
+
+SIM_RUN = "sim"
+"""The run id of an in-process run (it never leaves the process)."""
 
 
 @dataclass
@@ -32,126 +40,83 @@ class RunResult:
     series: dict[str, Array]
 
 
+@dataclass
+class VirtualSwarm:
+    """A world and its agents on one virtual clock and network, ready to :meth:`run` (tests use it directly
+    to run the realtime mode, or a lossy network, deterministically)."""
+
+    world: World
+    agents: list[Agent]
+    runner: VirtualRun
+    clock: VirtualClock
+    network: InMemoryNetwork
+
+    def run(self, until_s: float | None = None) -> dict[str, Any]:
+        self.runner.run(until_s)
+        if self.world.summary is None:
+            raise RuntimeError("the virtual run stopped before the world finished")
+        return self.world.summary
+
+
+def build_swarm(
+    scenario: Scenario,
+    *,
+    mode: str = "lockstep",
+    delay: DelayModel | None = None,
+    objects: bool = True,
+    stopwatch: Stopwatch = stopwatch,
+    progress: Progress | None = None,
+    record_problems: list[Array] | None = None,
+    world_config: WorldConfig | None = None,
+    agent_config: Callable[[int], AgentConfig] | None = None,
+) -> VirtualSwarm:
+    """The world and one agent per herder of ``scenario`` on a virtual clock (see :class:`VirtualSwarm`).
+
+    ``objects``: messages travel as objects (``False``: encoded and decoded, as over Zenoh). ``delay``: the
+    network's latency model (default: instantaneous).
+    """
+    clock = VirtualClock()
+    net = InMemoryNetwork(objects=objects)
+    runner = VirtualRun(clock, net, delay)
+    wcfg = world_config or WorldConfig(run=SIM_RUN, scenario_toml="", autostart=True, mode=mode)
+    wbus = net.bus("world")
+    wep = Endpoint(wbus, wcfg.run, clock)
+    world = World(wcfg, scenario, wep, stopwatch=stopwatch, progress=progress)
+    world_subscribe(wep)
+    team = TeamCommand(scenario) if scenario.estimation is None else None
+    agents = []
+    for i in range(scenario.N):
+        acfg = agent_config(i) if agent_config is not None else AgentConfig(run=wcfg.run, herder=i)
+        ep = Endpoint(net.bus(f"herder-{i}"), wcfg.run, clock)
+        agent_subscribe(ep, i)
+        core = HerderCore(scenario, i, stopwatch=stopwatch, team=team, problems=record_problems)
+        agents.append(Agent(acfg, scenario, ep, core=core))
+    for a in agents:  # declare the roster (tokens stay for the run: the network dies with it)
+        a.ep.bus.declare_token(a.keys.alive_herder(a.i))
+    wbus.declare_token(world.keys.alive_world)
+    runner.add(world, wep)
+    for a in agents:
+        runner.add(a, a.ep)
+    return VirtualSwarm(world, agents, runner, clock, net)
+
+
 def run_sim(
     scenario: Scenario,
     *,
     progress: Progress | None = None,
-    clock: Callable[[], float] = time.perf_counter,
+    clock: Stopwatch = stopwatch,
     record_problems: list[Array] | None = None,
 ) -> RunResult:
     """Run a whole scenario in this process; ``progress(k, K)`` is called every 1 % of the run.
 
-    ``record_problems``, when given a list, receives every fusion problem (k, d, d) solved (for tests).
+    ``clock`` measures the wall time; ``record_problems``, when given a list, receives every fusion problem
+    (k, d, d) solved (for tests and benchmarks).
     """
-    if scenario.estimation is None:
-        return _run_perfect(scenario, progress, clock)
-    return _run_cic(scenario, progress, clock, record_problems)
-
-
-def _run_perfect(scenario: Scenario, progress: Progress | None, clock: Callable[[], float]) -> RunResult:
-    plant = Plant(scenario)
-    rec = Recorder(scenario)
-    controller = scenario.make_controller()
-    K = scenario.steps
-    every = max(1, K // 100)
     t0 = clock()
-    for k in range(K):
-        rec.record(k, plant.x, plant.u, plant.goal)
-        udot = controller.velocities(plant.x, plant.u, plant.t)
-        plant.step(udot)
-        if progress is not None and k % every == 0:
-            progress(k, K)
-    rec.record(K, plant.x, plant.u, plant.goal)
+    swarm = build_swarm(scenario, stopwatch=clock, progress=progress, record_problems=record_problems)
+    summary = swarm.run()
+    summary["mode"] = "sim"
     wall = clock() - t0
-    if progress is not None:
-        progress(K, K)
-    msgs = (
-        K + 1
-    ) + K * scenario.N  # a tick with the truth every tick (the last included), one command per herder
-    return RunResult(
-        summarize(rec, mode="sim", wall_time_s=wall, extra={"comm": comm_summary(msgs)}), rec, {}
-    )
-
-
-def comm_summary(messages: int, dropped: int = 0, rejected: int = 0) -> dict[str, int]:
-    return {"messages": messages, "dropped": dropped, "rejected": rejected}
-
-
-def _run_cic(
-    scenario: Scenario,
-    progress: Progress | None,
-    clock: Callable[[], float],
-    record_problems: list[Array] | None,
-) -> RunResult:
-    """CIC: every herder estimates with its own CO-DKF and runs IC on its own estimate (paper IV-C)."""
-    est = scenario.estimation
-    assert est is not None
-    plant = Plant(scenario)
-    rec = Recorder(scenario)
-    erec = EstimationRecorder(scenario, plant.round_every)
-    herders = [HerderCore(scenario, i, clock=clock) for i in range(scenario.N)]
-    K, N = scenario.steps, scenario.N
-    every = max(1, K // 100)
-    xi_true = np.empty(2 * (scenario.M + N))
-    messages = 0
-    t0 = clock()
-    for k in range(K + 1):
-        rec.record(k, plant.x, plant.u, plant.goal)
-        if plant.is_round(k):
-            xi_true[: 2 * scenario.M] = plant.x.reshape(-1)
-            xi_true[2 * scenario.M :] = plant.u.reshape(-1)
-            meas = plant.measure_all()
-            pairs = {h.i: h.info_pair(*meas[h.i]) for h in herders}
-            positions = {h.i: h.reported_position() for h in herders}
-            if record_problems is not None:
-                from cic_swarm.core.estimator import neighbours
-
-                for h in herders:
-                    ids = neighbours(h.i, positions, est.comm_radius_m)
-                    if len(ids) > 1:
-                        record_problems.append(np.stack([pairs[j].S for j in ids]))
-            for h in herders:
-                h.round_update(pairs, positions)
-            ests = [h.est for h in herders if h.est is not None]
-            erec.record(
-                k,
-                np.stack([e.xi for e in ests]),
-                plant.x,
-                plant.u,
-                nees=np.array([nees(e, xi_true) for e in ests]),
-            )
-            messages += 2 * N  # a measurement to and an information pair from every herder
-        if k == K:
-            messages += 1  # the last tick (no commands follow it)
-            break
-        t = plant.t
-        cmd = np.empty((N, 2))
-        for h in herders:
-            cmd[h.i] = h.own_command(h.command(t))
-        for h in herders:
-            h.predict(t)
-        plant.step(cmd)
-        if k % plant.round_every == 0:
-            messages += 1 + N  # a tick, and every herder's plan up to the next round (one command each)
-        if progress is not None and k % every == 0:
-            progress(k, K)
-    wall = clock() - t0
-    if progress is not None:
-        progress(K, K)
-    noise_std = float(np.sqrt(est.R))
-    d = 2 * (scenario.M + N)
-    gaps = [g for h in herders for g in h.stats.gaps]
-    extra = {
-        "estimation": erec.summary(noise_std, d),
-        "fusion": fusion_summary(
-            est.solver,
-            est.fusion,
-            gaps,
-            [s for h in herders for s in h.stats.supports],
-            [m for h in herders for m in h.stats.solve_ms],
-            [n for h in herders for n in h.stats.neighbours],
-        ),
-        "comm": comm_summary(messages),
-        "linearisation": est.linearisation,
-    }
-    return RunResult(summarize(rec, mode="sim", wall_time_s=wall, extra=extra), rec, erec.series(noise_std))
+    summary["wall_time_s"] = wall
+    summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else None
+    return RunResult(summary, swarm.world.rec, swarm.world.series())

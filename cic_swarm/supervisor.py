@@ -21,15 +21,15 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final, cast
+from typing import Any, Final
 
 from cic_swarm.errors import DecodeError, RunError
 from cic_swarm.runtime.clock import Clock, WallClock
+from cic_swarm.runtime.modes import get_mode
 from cic_swarm.scenario import Scenario
 from cic_swarm.transport.bus import Bus
 from cic_swarm.transport.keys import Keys
-from cic_swarm.transport.messages import RunMode, Start, Stop, WorldStatus, decode
-from cic_swarm.world.main import REALTIME_START_LEAD_S
+from cic_swarm.transport.messages import Start, Stop, WorldStatus, decode
 
 Progress = Callable[[float, float, str], None]
 
@@ -230,10 +230,10 @@ class Supervisor:
                     else None
                 )
                 self.traffic = {"messages": 0, "bytes": 0}
-                lead = REALTIME_START_LEAD_S if c.mode == "realtime" else 0.0
+                lead = get_mode(c.mode).start_lead_s
                 start = Start(
                     run=c.run,
-                    mode=cast(RunMode, c.mode),
+                    mode=c.mode,
                     t0=self.clock.wall() + lead,
                     herders=list(range(c.scenario.N)),
                 )

@@ -11,9 +11,7 @@ Per tick k the order is fixed (so the in-process and the distributed runs agree 
 
 from __future__ import annotations
 
-import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +30,8 @@ from cic_swarm.core.herding import IndividualIC
 from cic_swarm.core.kalman import InfoPair, codkf_update
 from cic_swarm.core.models import Array
 from cic_swarm.errors import ConfigError
+from cic_swarm.metrics import FusionRecord
+from cic_swarm.runtime.clock import Stopwatch, stopwatch
 from cic_swarm.scenario import Scenario
 
 INIT_STREAM = 1
@@ -50,31 +50,65 @@ def shared_initial_estimate(scenario: Scenario) -> EstimateState:
     return initial_estimate(scenario.x0(), scenario.u0(), est.init_std_m, rng)
 
 
-@dataclass
-class FusionStats:
-    """Per-round fusion records of one herder: gap, support size, solve time [ms], neighbours."""
+class TeamCommand:
+    """The team's command on the true state, evaluated once per tick for every in-process herder.
 
-    gaps: list[float] = field(default_factory=list)
-    supports: list[int] = field(default_factory=list)
-    solve_ms: list[float] = field(default_factory=list)
-    neighbours: list[int] = field(default_factory=list)
+    Perfect-information herders all evaluate the same controller on the same truth (the tick's), so in one
+    process — ``cic-swarm sim`` — they share one evaluation: the same call on the same inputs, so the same
+    bits as N agents each computing it, and one controller whose state (a herd split) evolves once per tick.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.controller = scenario.make_controller()
+        self._key: tuple[Array, Array, float] | None = None
+        self._udot: Array | None = None
+
+    def velocities(self, x: Array, u: Array, t: float) -> Array:
+        key = self._key
+        if key is None or key[0] is not x or key[1] is not u or key[2] != t or self._udot is None:
+            self._udot = self.controller.velocities(x, u, t)
+            self._key = (x, u, t)
+        return self._udot
 
 
 class HerderCore:
-    """Herder i: its controller, its estimate (when the scenario estimates), its fusion warm start."""
+    """Herder i: its controller, its estimate (when the scenario estimates), its fusion warm start.
 
-    def __init__(self, scenario: Scenario, i: int, *, clock: Callable[[], float] = time.perf_counter) -> None:
+    Parameters
+    ----------
+    scenario, i
+        The run's scenario and this herder's id.
+    stopwatch
+        Measures fusion solve times (real elapsed time).
+    team
+        Perfect information only: a :class:`TeamCommand` shared by the herders of one process.
+    problems
+        If given, every fusion problem solved is appended to it (the stack of the fused S̄_j, (k, d, d)).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        i: int,
+        *,
+        stopwatch: Stopwatch = stopwatch,
+        team: TeamCommand | None = None,
+        problems: list[Array] | None = None,
+    ) -> None:
         if not 0 <= i < scenario.N:
             raise ConfigError(f"herder id {i} is out of range [0, {scenario.N})")
         self.scenario = scenario
         self.i = i
         self.M, self.N = scenario.M, scenario.N
+        self.dt = scenario.dt_s
         self.controller = scenario.make_controller()
-        self.clock = clock
+        self.team = team if scenario.estimation is None else None
+        self.problems = problems
+        self.clock = stopwatch
         self.cfg = scenario.estimation
         self.est: EstimateState | None = None
         self.meas_model: MeasurementModel | None = None
-        self.stats = FusionStats()
+        self.fusion: list[FusionRecord] = []
         self._lam_prev: dict[int, float] = {}
         self._last: tuple[Array, Array, Array, Array] | None = None  # udot, f, J_fx, J_fu of the last command
         self._own_fix: Array | None = None  # this round's measurement of the herder's own position
@@ -89,25 +123,38 @@ class HerderCore:
     def estimating(self) -> bool:
         return self.est is not None
 
-    def reported_position(self) -> Array:
+    def snapshot(self) -> EstimateState | None:
+        """A copy of the estimate now (a round's prior), to fuse on later (:meth:`fuse`)."""
+        return None if self.est is None else EstimateState(self.est.xi.copy(), self.est.P.copy())
+
+    def restore(self, state: EstimateState | None) -> None:
+        """Make ``state`` the estimate (a snapshot, or the estimate a plan kept)."""
+        self.est = state
+
+    def reported_position(self, prior: EstimateState | None = None) -> Array:
         """The position this herder reports with its gossip (2,): its measurement of itself in this round's
         measurement (every herder senses itself), else its own estimate of itself.
 
         The measurement (noise √R ≈ 0.26 m) is what a robot knows of where it is; the estimate can be metres
         off at round 0 (init_std 3 m), and the communication-radius filter would then drop real neighbours.
         """
-        assert self.est is not None
+        prior = self.est if prior is None else prior
+        assert prior is not None
         if self._own_fix is not None:
             return self._own_fix.copy()
-        return self.est.xi[2 * self.M + 2 * self.i : 2 * self.M + 2 * self.i + 2].copy()
+        return prior.xi[2 * self.M + 2 * self.i : 2 * self.M + 2 * self.i + 2].copy()
 
-    def info_pair(self, indices: NDArray[np.int_], z: Array) -> InfoPair:
-        """(c, C, s̄, S̄) for this round from the prior and the world's measurement (indices (n,), z (n, 2))."""
-        assert self.est is not None and self.meas_model is not None
+    def info_pair(
+        self, indices: NDArray[np.int_], z: Array, prior: EstimateState | None = None
+    ) -> InfoPair:
+        """(c, C, s̄, S̄) for this round from the prior (default: the estimate now) and the world's
+        measurement (indices (n,), z (n, 2))."""
+        prior = self.est if prior is None else prior
+        assert prior is not None and self.meas_model is not None
         own = np.flatnonzero(np.asarray(indices) == self.M + self.i)
         self._own_fix = np.asarray(z, dtype=float)[own[0]].copy() if own.size else None
         # the own estimate is finite and exactly symmetric (every step that makes it symmetrizes and checks it)
-        return make_info_pair(self.est, self.meas_model.information(indices, z), validate=False)
+        return make_info_pair(prior, self.meas_model.information(indices, z), validate=False)
 
     def round_update(self, pairs: Mapping[int, InfoPair], positions: Mapping[int, Array]) -> FusionResult:
         """Fuse the priors of the neighbours within d_c (by reported positions) and apply eq. 10.
@@ -125,6 +172,8 @@ class HerderCore:
             if fresh.any():
                 prev[fresh] = 1.0 / len(ids)
             lam0 = prev / prev.sum() if prev.sum() > 0 else None
+        if self.problems is not None and len(ids) > 1:
+            self.problems.append(np.stack([pairs[j].S for j in ids]))
         t0 = self.clock()
         xi, P, res = codkf_update(
             [pairs[j] for j in ids],
@@ -134,13 +183,24 @@ class HerderCore:
             ids=ids,
             validate=False,  # pairs are checked where they are made: make_info_pair, or decoding a message
         )
-        self.stats.solve_ms.append((self.clock() - t0) * 1e3)
-        self.stats.gaps.append(float(res.gap))
-        self.stats.supports.append(int(res.support))
-        self.stats.neighbours.append(len(ids))
+        solve_ms = (self.clock() - t0) * 1e3
+        self.fusion.append(FusionRecord(float(res.gap), int(res.support), solve_ms, len(ids)))
         self._lam_prev = dict(zip(ids, (float(v) for v in res.lam), strict=True))
         self.est = EstimateState(xi, P)
         return res
+
+    def fuse(
+        self, prior: EstimateState, pairs: Mapping[int, InfoPair], positions: Mapping[int, Array]
+    ) -> FusionResult:
+        """:meth:`round_update` applied to ``prior`` (the estimate at the round's tick, see :meth:`snapshot`)
+        — the estimate becomes that round's posterior, whatever was predicted since."""
+        self.est = prior
+        return self.round_update(pairs, positions)
+
+    @property
+    def last_fusion(self) -> FusionRecord | None:
+        """The record of the last round's fusion (None before the first)."""
+        return self.fusion[-1] if self.fusion else None
 
     @property
     def last_weights(self) -> dict[int, float]:
@@ -153,7 +213,8 @@ class HerderCore:
         if self.est is None:
             if truth is None:
                 raise ValueError("a perfect-information herder needs the true state")
-            udot: Array = self.controller.velocities(truth[0], truth[1], t)
+            ctl = self.team if self.team is not None else self.controller
+            udot: Array = ctl.velocities(truth[0], truth[1], t)
             return udot
         x_hat, u_hat = self.est.split(self.M)
         assert isinstance(self.controller, IndividualIC)
@@ -179,3 +240,38 @@ class HerderCore:
             rows = ic_jacobian_fd(lambda x, u: ctl.velocities(x, u, t), x_hat, u_hat)
         self.est = predict(self.est, f, J_fx, J_fu, udot, self.scenario.dt_s, self.cfg.Q, rows)
         self._last = None
+
+    def plan(
+        self,
+        k: int,
+        steps: int,
+        t: float,
+        truth: tuple[Array, Array] | None = None,
+        keep_at: int | None = None,
+    ) -> tuple[list[Array], EstimateState | None]:
+        """Own commands (2,) for steps k … k+steps-1, each followed by the prediction it implies; the
+        estimate ends at step k+steps. Without estimation steps = 1 and the command is IC on ``truth``.
+
+        ``t`` is the time of step k (the tick's); later steps are at j·dt. Also returns the estimate as it
+        was at step ``keep_at`` (k <= keep_at <= k+steps), if asked (the next round's prior).
+        """
+        rows: list[Array] = []
+        kept = None
+        for j in range(k, k + steps):
+            if j == keep_at:
+                kept = self.est
+            tj = t if j == k else j * self.dt
+            udot = self.command(tj, truth=truth if self.est is None else None)
+            rows.append(self.own_command(udot))
+            self.predict(tj)
+        if keep_at == k + steps:
+            kept = self.est
+        return rows, kept
+
+    def predict_through(self, k_from: int, k_to: int) -> None:
+        """Command and predict through steps k_from … k_to-1 whose ticks never came (estimating only)."""
+        if self.est is None:
+            return
+        for j in range(k_from, k_to):
+            self.command(j * self.dt)
+            self.predict(j * self.dt)

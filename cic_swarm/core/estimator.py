@@ -26,9 +26,9 @@ import numpy as np
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
+from cic_swarm.core.errors import EstimatorError
 from cic_swarm.core.kalman import InfoPair, check_finite, prior_information
 from cic_swarm.core.models import Array
-from cic_swarm.core.errors import EstimatorError
 
 IntArray = NDArray[np.int_]
 
@@ -79,6 +79,14 @@ class MeasurementModel:
         return c, C
 
 
+def stack(x: Array, u: Array) -> Array:
+    """The stacked state ξ = [x; u] (2M + 2N,) of evader (M, 2) and herder (N, 2) positions [m].
+
+    The one place positions become a state vector; :meth:`EstimateState.split` is its inverse.
+    """
+    return np.concatenate([np.asarray(x).reshape(-1), np.asarray(u).reshape(-1)])
+
+
 @dataclass
 class EstimateState:
     """One herder's estimate: mean ξ (d,) and covariance P (d, d)."""
@@ -93,7 +101,7 @@ class EstimateState:
 
 def initial_estimate(x0: Array, u0: Array, init_std_m: float, rng: np.random.Generator) -> EstimateState:
     """ξ̂₀ = ξ_true(0) + N(0, σ₀² I), P₀ = σ₀² I (σ₀ = init_std_m; a tiny floor keeps P₀ invertible)."""
-    xi_true = np.concatenate([x0.reshape(-1), u0.reshape(-1)])
+    xi_true = stack(x0, u0)
     var = max(init_std_m, 1e-3) ** 2
     return EstimateState(
         xi_true + rng.normal(0.0, init_std_m, size=xi_true.shape), var * np.eye(xi_true.size)

@@ -10,6 +10,11 @@ hold them to it:
   network thread. When a subscription is full the *oldest* sample is dropped and counted in ``dropped``: a
   stalled consumer never stalls the network (a full Zenoh FIFO channel would block the session's receive
   thread, and every other subscription with it).
+- **One event stream per process.** Given a ``sink`` (a :class:`Channel` of an :class:`EventInbox`), a
+  subscription delivers into the process's single inbox instead: every subscription of the process is one
+  channel of it (its own capacity and drop count), and the process waits on all of them with one blocking
+  :meth:`EventInbox.next`, oldest event first. No polling loops.
+- **Time** goes through an injected :class:`~cic_swarm.runtime.clock.Clock` (default: the wall clock).
 - **Key expressions** follow Zenoh: ``/``-separated non-empty chunks; ``*`` matches exactly one chunk, ``**``
   zero or more; neither matches a *verbatim* chunk (one starting with ``@``, like ``@v1``). ``$*`` sub-chunk
   wildcards are not used by cic_swarm and are rejected. Publications, queryables and tokens use concrete
@@ -27,18 +32,20 @@ import collections
 import functools
 import logging
 import threading
-import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Final, Generic, Protocol, Self, TypeAlias, TypeVar
+from typing import Any, Final, Generic, Protocol, Self, TypeAlias, TypeVar
 
 from cic_swarm.errors import ConfigError, RunError
+from cic_swarm.runtime.clock import Clock, WallClock
 
 __all__ = [
     "DEFAULT_CAPACITY",
     "Bus",
     "BusClosedError",
+    "Channel",
+    "EventInbox",
     "InMemoryBus",
     "InMemoryNetwork",
     "Inbox",
@@ -46,6 +53,7 @@ __all__ = [
     "QueryHandler",
     "Queryable",
     "Received",
+    "Sink",
     "Subscription",
     "Token",
     "TransportError",
@@ -62,10 +70,14 @@ DEFAULT_CAPACITY: Final = 4096
 Received: TypeAlias = tuple[str, bytes]
 """One sample: the concrete key it was published on, and its payload."""
 
+Deliver: TypeAlias = "Callable[[Sink[Any], Any, str, str], None]"
+"""A simulated network's delivery: ``deliver(sink, item, sender, receiver)`` (see InMemoryNetwork.deliver)."""
+
 QueryHandler: TypeAlias = Callable[[str], bytes]
 """Answers a query (given the query's key expression) with a payload. Must be fast and thread-safe."""
 
 T = TypeVar("T")
+T_contra = TypeVar("T_contra", contravariant=True)
 E = TypeVar("E")
 
 
@@ -157,9 +169,9 @@ class Inbox(Generic[T]):
     :meth:`put` never blocks and never raises, so it is the only thing a network callback calls.
     """
 
-    def __init__(self, capacity: int) -> None:
-        if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
-            raise ConfigError(f"subscription capacity must be a positive int, got {capacity!r}")
+    def __init__(self, capacity: int, clock: Clock | None = None) -> None:
+        _check_capacity(capacity)
+        self._clock: Clock = clock if clock is not None else WallClock()
         self._items: collections.deque[T] = collections.deque()
         self._capacity = capacity
         self._cond = threading.Condition(threading.Lock())
@@ -206,13 +218,13 @@ class Inbox(Generic[T]):
 
     def recv(self, timeout_s: float) -> T | None:
         """The next item, waiting at most ``timeout_s`` s; ``None`` on timeout or once closed and empty."""
-        deadline = time.monotonic() + max(0.0, timeout_s)
+        deadline = self._clock.now() + max(0.0, timeout_s)
         with self._cond:
             while not self._items:
-                remaining = deadline - time.monotonic()
+                remaining = deadline - self._clock.now()
                 if self._closed or remaining <= 0.0:
                     return None
-                self._cond.wait(remaining)
+                self._clock.wait(self._cond, remaining)
             return self._items.popleft()
 
     def drain(self, max_items: int | None = None) -> list[T]:
@@ -220,6 +232,123 @@ class Inbox(Generic[T]):
         with self._cond:
             n = len(self._items) if max_items is None else min(max_items, len(self._items))
             return [self._items.popleft() for _ in range(n)]
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+def _check_capacity(capacity: object) -> None:
+    if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
+        raise ConfigError(f"subscription capacity must be a positive int, got {capacity!r}")
+
+
+class Sink(Protocol[T_contra]):
+    """Where a subscription delivers: :meth:`put` never blocks and never raises (a network callback calls it)."""
+
+    def put(self, item: T_contra) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class Channel(Generic[T]):
+    """One source of an :class:`EventInbox` (one subscription): its own capacity and counters.
+
+    When the channel holds ``capacity`` undelivered items, its *oldest* is dropped (and counted), so a flood
+    on one key never evicts the events of another.
+    """
+
+    def __init__(self, inbox: EventInbox, tag: str, capacity: int) -> None:
+        _check_capacity(capacity)
+        self.inbox = inbox
+        self.tag = tag
+        self.capacity = capacity
+        self.queued = 0
+        self.received = 0
+        self.dropped = 0
+        self.closed = False
+
+    def put(self, item: T) -> None:
+        self.inbox._put(self, item)
+
+    def close(self) -> None:
+        self.closed = True
+
+    def __repr__(self) -> str:
+        return f"Channel({self.tag!r}, queued={self.queued}, dropped={self.dropped})"
+
+
+class EventInbox:
+    """The one event stream of a process: a FIFO fed by many channels, drained by one :meth:`next`.
+
+    Thread-safe: channels are fed from network threads, :meth:`next` runs in the process's own loop. Every
+    wait is bounded and goes through the process's clock.
+    """
+
+    def __init__(self, clock: Clock | None = None) -> None:
+        self.clock: Clock = clock if clock is not None else WallClock()
+        self._items: collections.deque[tuple[Channel[Any], Any]] = collections.deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self.channels: list[Channel[Any]] = []
+
+    def channel(self, tag: str, capacity: int = DEFAULT_CAPACITY) -> Channel[Any]:
+        """A new source (one per subscription), tagged so the process knows what arrived where."""
+        ch: Channel[Any] = Channel(self, tag, capacity)
+        self.channels.append(ch)
+        return ch
+
+    def _put(self, channel: Channel[Any], item: Any) -> None:
+        with self._cond:
+            if self._closed or channel.closed:
+                return
+            if channel.queued >= channel.capacity:
+                self._drop_oldest(channel)
+            self._items.append((channel, item))
+            channel.queued += 1
+            channel.received += 1
+            self._cond.notify()
+
+    def _drop_oldest(self, channel: Channel[Any]) -> None:
+        for j, (ch, _item) in enumerate(self._items):
+            if ch is channel:
+                del self._items[j]
+                channel.queued -= 1
+                channel.dropped += 1
+                return
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+    def try_next(self) -> tuple[Channel[Any], Any] | None:
+        """The oldest event, or ``None`` at once."""
+        with self._cond:
+            if not self._items:
+                return None
+            ch, item = self._items.popleft()
+            ch.queued -= 1
+            return ch, item
+
+    def next(self, timeout_s: float) -> tuple[Channel[Any], Any] | None:
+        """The oldest event, waiting at most ``timeout_s`` of the clock's time; ``None`` on timeout or once
+        closed and empty."""
+        deadline = self.clock.now() + max(0.0, timeout_s)
+        with self._cond:
+            while not self._items:
+                remaining = deadline - self.clock.now()
+                if self._closed or remaining <= 0.0:
+                    return None
+                self.clock.wait(self._cond, remaining)
+            ch, item = self._items.popleft()
+            ch.queued -= 1
+            return ch, item
+
+    @property
+    def dropped(self) -> int:
+        """Events dropped by all channels (each channel was full)."""
+        return sum(ch.dropped for ch in self.channels)
 
     def close(self) -> None:
         with self._cond:
@@ -263,15 +392,19 @@ class Subscription(_Handle, Generic[T]):
     """A pull handler: a bounded FIFO of received items, drained by the caller.
 
     Created by :meth:`Bus.subscribe` (items are :data:`Received` ``(key, payload)`` pairs) and
-    :meth:`Bus.subscribe_liveliness` (items are :class:`LivelinessEvent`).
+    :meth:`Bus.subscribe_liveliness` (items are :class:`LivelinessEvent`). A subscription made with a
+    ``sink`` delivers into that :class:`Channel` of a process's :class:`EventInbox` (read the inbox, not the
+    subscription).
     """
 
-    def __init__(self, key: str, inbox: Inbox[T], on_close: Callable[[], None]) -> None:
+    def __init__(self, key: str, inbox: Inbox[T] | Channel[T], on_close: Callable[[], None]) -> None:
         super().__init__(key, on_close)
         self._inbox = inbox
 
     @property
     def inbox(self) -> Inbox[T]:
+        if not isinstance(self._inbox, Inbox):
+            raise TransportError(f"the subscription on {self.key!r} delivers into a process inbox")
         return self._inbox
 
     @property
@@ -283,19 +416,19 @@ class Subscription(_Handle, Generic[T]):
         return self._inbox.dropped
 
     def __len__(self) -> int:
-        return len(self._inbox)
+        return self._inbox.queued if isinstance(self._inbox, Channel) else len(self._inbox)
 
     def try_recv(self) -> T | None:
         """The oldest queued item, or ``None`` at once."""
-        return self._inbox.try_recv()
+        return self.inbox.try_recv()
 
     def recv(self, timeout_s: float) -> T | None:
         """The oldest item, waiting at most ``timeout_s``; ``None`` on timeout."""
-        return self._inbox.recv(timeout_s)
+        return self.inbox.recv(timeout_s)
 
     def drain(self, max_items: int | None = None) -> list[T]:
         """All queued items, oldest first."""
-        return self._inbox.drain(max_items)
+        return self.inbox.drain(max_items)
 
     def close(self) -> None:
         super().close()
@@ -320,8 +453,10 @@ class Bus(Protocol):
         """Send ``payload`` on the concrete ``key``; ``block`` selects congestion control BLOCK (ctl)."""
         ...
 
-    def subscribe(self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY) -> Subscription[Received]:
-        """A pull subscription on ``key_expr`` (wildcards allowed)."""
+    def subscribe(
+        self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None
+    ) -> Subscription[Received]:
+        """A pull subscription on ``key_expr`` (wildcards allowed); into ``sink`` if given."""
         ...
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Queryable:
@@ -341,7 +476,12 @@ class Bus(Protocol):
         ...
 
     def subscribe_liveliness(
-        self, key_expr: str, *, history: bool = True, capacity: int = DEFAULT_CAPACITY
+        self,
+        key_expr: str,
+        *,
+        history: bool = True,
+        capacity: int = DEFAULT_CAPACITY,
+        sink: Channel[LivelinessEvent] | None = None,
     ) -> Subscription[LivelinessEvent]:
         """Liveliness put/delete events on ``key_expr``; with ``history``, the live tokens first."""
         ...
@@ -381,7 +521,7 @@ def _common_prefix(keys: Iterable[str]) -> str:
     return "/".join(prefix)
 
 
-def wait_roster(bus: Bus, expected: Iterable[str], timeout_s: float) -> set[str]:
+def wait_roster(bus: Bus, expected: Iterable[str], timeout_s: float, clock: Clock | None = None) -> set[str]:
     """Wait until every key in ``expected`` is alive on ``bus``; return those still missing at the deadline.
 
     Event driven: one liveliness subscription (with history) on the keys' common prefix, so it neither polls
@@ -390,7 +530,8 @@ def wait_roster(bus: Bus, expected: Iterable[str], timeout_s: float) -> set[str]
     wanted = {validate_key_expr(k, wildcards=False) for k in expected}
     if not wanted:
         return set()
-    deadline = time.monotonic() + max(0.0, timeout_s)
+    clock = clock if clock is not None else WallClock()
+    deadline = clock.now() + max(0.0, timeout_s)
     prefix = _common_prefix(wanted)
     exprs = (
         [prefix if prefix in wanted and len(wanted) == 1 else f"{prefix}/**"] if prefix else sorted(wanted)
@@ -410,7 +551,7 @@ def wait_roster(bus: Bus, expected: Iterable[str], timeout_s: float) -> set[str]
                 for event in sub.drain():
                     apply(event)
             missing = wanted - alive
-            remaining = deadline - time.monotonic()
+            remaining = deadline - clock.now()
             if not missing or remaining <= 0.0:
                 return missing
             # Block on the first subscription; with several, in short slices so the others are drained too.
@@ -432,17 +573,22 @@ class InMemoryNetwork:
     closing one handle removes exactly that participant's subscriptions, queryables and tokens.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, objects: bool = False) -> None:
         self._cond = threading.Condition(threading.RLock())
-        self._subs: list[tuple[str, Inbox[Received], InMemoryBus]] = []
-        self._routes: dict[str, list[Inbox[Received]]] = {}  # key -> matching inboxes; reset on (un)subscribe
-        self._live_subs: list[tuple[str, Inbox[LivelinessEvent], InMemoryBus]] = []
+        self._subs: list[tuple[str, Sink[Received], InMemoryBus]] = []
+        self._routes: dict[str, list[tuple[Sink[Received], InMemoryBus]]] = {}  # key -> matching inboxes; reset on (un)subscribe
+        self._live_subs: list[tuple[str, Sink[LivelinessEvent], InMemoryBus]] = []
         self._queryables: list[tuple[str, QueryHandler, InMemoryBus, int]] = []
         self._tokens: dict[int, tuple[str, InMemoryBus]] = {}
         self._token_count: collections.Counter[str] = collections.Counter()
         self._next_id = 0
         self.published = 0
         """Number of publications (for statistics)."""
+        self.deliver: Deliver | None = None
+        """If set, every sample goes through it instead of straight into the subscriber's sink (a simulated
+        network: :class:`~cic_swarm.runtime.loop.VirtualRun` delays or drops it on virtual time)."""
+        self.objects = objects
+        """Whether publications may carry message objects instead of bytes (in-process runs skip encoding)."""
 
     def bus(self, name: str = "") -> InMemoryBus:
         """A new participant handle."""
@@ -453,18 +599,22 @@ class InMemoryNetwork:
         return self._next_id
 
     # All the methods below are called by InMemoryBus with its own checks done.
-    def _publish(self, key: str, payload: bytes) -> None:
+    def _publish(self, key: str, payload: object, sender: InMemoryBus) -> None:
         with self._cond:
             self.published += 1
             route = self._routes.get(key)
             if route is None:
                 route = self._routes[key] = [
-                    inbox for expr, inbox, _ in self._subs if key_intersects(expr, key)
+                    (inbox, owner) for expr, inbox, owner in self._subs if key_intersects(expr, key)
                 ]
-            for inbox in route:
-                inbox.put((key, payload))
+            deliver = self.deliver
+            for inbox, owner in route:
+                if deliver is None:
+                    inbox.put((key, payload))
+                else:
+                    deliver(inbox, (key, payload), sender.name, owner.name)
 
-    def _subscribe(self, expr: str, inbox: Inbox[Received], owner: InMemoryBus) -> Callable[[], None]:
+    def _subscribe(self, expr: str, inbox: Sink[Received], owner: InMemoryBus) -> Callable[[], None]:
         entry = (expr, inbox, owner)
         with self._cond:
             self._subs.append(entry)
@@ -528,7 +678,7 @@ class InMemoryNetwork:
             return {k for k in self._token_count if key_intersects(expr, k)}
 
     def _subscribe_liveliness(
-        self, expr: str, inbox: Inbox[LivelinessEvent], owner: InMemoryBus, *, history: bool
+        self, expr: str, inbox: Sink[LivelinessEvent], owner: InMemoryBus, *, history: bool
     ) -> Callable[[], None]:
         entry = (expr, inbox, owner)
         with self._cond:
@@ -559,6 +709,11 @@ class InMemoryBus:
         return f"InMemoryBus({self._name!r}{', closed' if self._closed else ''})"
 
     @property
+    def name(self) -> str:
+        """The participant's name (who sends and receives, for a simulated network's delay model)."""
+        return self._name
+
+    @property
     def network(self) -> InMemoryNetwork:
         return self._network
 
@@ -578,14 +733,19 @@ class InMemoryBus:
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
         self._check_open()
         validate_key_expr(key, wildcards=False)
-        if not isinstance(payload, bytes | bytearray | memoryview):
+        if isinstance(payload, bytes | bytearray | memoryview):
+            self._network._publish(key, bytes(payload), self)
+        elif self._network.objects:
+            self._network._publish(key, payload, self)
+        else:
             raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
-        self._network._publish(key, bytes(payload))
 
-    def subscribe(self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY) -> Subscription[Received]:
+    def subscribe(
+        self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None
+    ) -> Subscription[Received]:
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[Received] = Inbox(capacity)
+        inbox: Inbox[Received] | Channel[Received] = sink if sink is not None else Inbox(capacity)
         sub = Subscription(key_expr, inbox, self._network._subscribe(key_expr, inbox, self))
         self._track(sub)
         return sub
@@ -625,11 +785,16 @@ class InMemoryBus:
         return self._network._roster(key_expr)
 
     def subscribe_liveliness(
-        self, key_expr: str, *, history: bool = True, capacity: int = DEFAULT_CAPACITY
+        self,
+        key_expr: str,
+        *,
+        history: bool = True,
+        capacity: int = DEFAULT_CAPACITY,
+        sink: Channel[LivelinessEvent] | None = None,
     ) -> Subscription[LivelinessEvent]:
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[LivelinessEvent] = Inbox(capacity)
+        inbox: Inbox[LivelinessEvent] | Channel[LivelinessEvent] = sink if sink is not None else Inbox(capacity)
         undeclare = self._network._subscribe_liveliness(key_expr, inbox, self, history=history)
         sub = Subscription(key_expr, inbox, undeclare)
         self._track(sub)

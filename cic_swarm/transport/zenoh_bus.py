@@ -4,7 +4,8 @@ imports zenoh.
 How the pitfalls of runtime.md §5 are handled here:
 
 - **Callbacks only enqueue.** Subscriptions use a :class:`zenoh.handlers.Callback` with ``indirect=False``
-  whose whole body is :meth:`~cic_swarm.transport.bus.Inbox.put` (a lock, a deque append, a notify): it runs
+  whose whole body is the sink's ``put`` (:class:`~cic_swarm.transport.bus.Inbox` or a process inbox's
+  :class:`~cic_swarm.transport.bus.Channel`: a lock, a deque append, a notify): it runs
   on the Zenoh receive thread, never blocks, never raises, and needs no extra Python thread. The caller drains
   the inbox in its own loop. Why not the Rust channels? A full :class:`~zenoh.handlers.FifoChannel` blocks the
   session's receive thread, which stalls *every* subscription of the session (measured: one full FIFO held
@@ -29,7 +30,6 @@ import json
 import logging
 import socket
 import threading
-import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,9 +39,11 @@ from typing import Any, Final, Literal, Self, cast, get_args
 import zenoh
 
 from cic_swarm.errors import ConfigError
+from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
     BusClosedError,
+    Channel,
     Inbox,
     LivelinessEvent,
     Queryable,
@@ -249,8 +251,9 @@ class ZenohBus:
         If the session cannot be opened (e.g. the listen port is taken).
     """
 
-    def __init__(self, config: BusConfig | None = None) -> None:
+    def __init__(self, config: BusConfig | None = None, clock: Clock | None = None) -> None:
         self._config = config if config is not None else BusConfig()
+        self._clock: Clock = clock if clock is not None else WallClock()
         self._lock = threading.RLock()
         self._closed = False
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
@@ -291,11 +294,11 @@ class ZenohBus:
 
     def wait_connected(self, n: int, timeout_s: float) -> bool:
         """Wait until this session has transports to at least ``n`` peers or routers; ``False`` on timeout."""
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock.now() + timeout_s
         while len(self.peers()) + len(self.routers()) < n:
-            if time.monotonic() >= deadline:
+            if self._clock.now() >= deadline:
                 return False
-            time.sleep(_POLL_S)
+            self._clock.sleep_until(self._clock.now() + _POLL_S)
         return True
 
     # -- helpers ------------------------------------------------------------------------------------------
@@ -345,10 +348,12 @@ class ZenohBus:
         except zenoh.ZError as exc:
             raise TransportError(f"publication on {key!r} failed: {exc}") from None
 
-    def subscribe(self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY) -> Subscription[Received]:
+    def subscribe(
+        self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None
+    ) -> Subscription[Received]:
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[Received] = Inbox(capacity)
+        inbox: Inbox[Received] | Channel[Received] = sink if sink is not None else Inbox(capacity, self._clock)
 
         def on_sample(sample: zenoh.Sample) -> None:
             inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
@@ -441,11 +446,18 @@ class ZenohBus:
         return out
 
     def subscribe_liveliness(
-        self, key_expr: str, *, history: bool = True, capacity: int = DEFAULT_CAPACITY
+        self,
+        key_expr: str,
+        *,
+        history: bool = True,
+        capacity: int = DEFAULT_CAPACITY,
+        sink: Channel[LivelinessEvent] | None = None,
     ) -> Subscription[LivelinessEvent]:
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[LivelinessEvent] = Inbox(capacity)
+        inbox: Inbox[LivelinessEvent] | Channel[LivelinessEvent] = (
+            sink if sink is not None else Inbox(capacity, self._clock)
+        )
 
         def on_sample(sample: zenoh.Sample) -> None:
             inbox.put(LivelinessEvent(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
@@ -467,16 +479,16 @@ class ZenohBus:
         """Wait until a subscriber matches ``key`` (polling ``matching_status.matching``)."""
         validate_key_expr(key, wildcards=False)
         pub = self._publisher(key, False)
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock.now() + timeout_s
         while not _matching(pub):
-            if time.monotonic() >= deadline:
+            if self._clock.now() >= deadline:
                 return False
-            time.sleep(_POLL_S)
+            self._clock.sleep_until(self._clock.now() + _POLL_S)
         return True
 
     def wait_roster(self, expected: Iterable[str], timeout_s: float) -> set[str]:
         self._check_open()
-        return wait_roster(self, expected, timeout_s)
+        return wait_roster(self, expected, timeout_s, self._clock)
 
     def close(self) -> None:
         with self._lock:

@@ -1,10 +1,15 @@
 """The world process: ground truth, sensors, the scenario queryable and the verdict (runtime.md §1, §4).
 
-``run_world(config, bus, clock)`` is free of argv and of Zenoh: it talks to any :class:`Bus`. Lockstep per
-tick k: record the truth → unless every live herder's command for k is already in (a ``Command`` carries a
-plan of the steps after its own), publish ``Tick`` (and, at round ticks, every live herder's ``Measurement``)
-and wait for the missing commands (and the round's ``HerderStatus``; bounded, a miss reuses the last command)
-→ integrate. Realtime: the same on a wall-clock schedule, never waiting past the next tick.
+:class:`World` is a reactor (:class:`~cic_swarm.runtime.loop.Process`): it reacts to the herders' commands
+and statuses, the control messages and the roster, and to its own deadlines; when it publishes a tick and
+when it integrates is the mode's :class:`~cic_swarm.runtime.modes.WorldPolicy`. The same object runs in a
+world process (:func:`run_world`, over Zenoh, on the wall clock) and inside ``cic-swarm sim`` (on a virtual
+clock, over the in-memory network) — one world step, one message count, one summary.
+
+Per step k the world records the truth; unless every live herder's command for k is already in (a
+``Command`` carries a plan of the steps after its own), it publishes ``Tick`` (and, at round ticks, every
+live herder's ``Measurement``); it integrates with every live herder's command (a missing one reuses the
+last; lost herders stand still).
 """
 
 from __future__ import annotations
@@ -12,43 +17,48 @@ from __future__ import annotations
 import contextlib
 import logging
 import socket
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
+from cic_swarm.core.estimator import stack
+from cic_swarm.core.fusion import SUPPORT_TOL
 from cic_swarm.core.models import Array
-from cic_swarm.errors import DecodeError, RunError
-from cic_swarm.metrics import EstimationRecorder, Recorder, fusion_summary, summarize, write_outputs
+from cic_swarm.errors import RunError
+from cic_swarm.metrics import (
+    EstimationRecorder,
+    FusionRecord,
+    Recorder,
+    fusion_summary,
+    summarize,
+    write_outputs,
+)
+from cic_swarm.runtime.clock import Clock, Stopwatch, WallClock, stopwatch
+from cic_swarm.runtime.endpoint import Endpoint, Event
+from cic_swarm.runtime.loop import serve
+from cic_swarm.runtime.modes import Timing, WorldPolicy, get_mode
 from cic_swarm.scenario import Scenario, loads_scenario
 from cic_swarm.transport.bus import Bus, LivelinessEvent
-from cic_swarm.transport.keys import Keys
 from cic_swarm.transport.messages import (
     Command,
     HerderStatus,
-    InfoPair,
+    Info,
     Limits,
     Measurement,
-    RunMode,
     ScenarioDoc,
     Start,
     Stop,
     Tick,
     WorldStatus,
-    decode,
 )
 from cic_swarm.world.plant import Plant
 
 log = logging.getLogger("cic_swarm.world")
 
-MODES = ("lockstep", "realtime")
-REALTIME_START_LEAD_S = 0.5
-"""How far ahead a realtime start is scheduled (Start.t0), so that every process is in its loop at step 0."""
-MAX_START_LEAD_S = 10.0
-"""A start's t0 further ahead than this is taken as this (a skewed clock must not stall the run)."""
+Progress = Callable[[int, int], None]
 
 
 @dataclass(frozen=True)
@@ -63,7 +73,7 @@ class WorldConfig:
     autostart: bool = False  # start by itself once every herder is alive (no `up` to send ctl/start)
     mode: str = "lockstep"  # used with autostart
     start_timeout_s: float = 60.0
-    cmd_timeout_s: float = 2.0  # lockstep: how long to wait for a herder's command before counting a miss
+    timing: Timing = field(default_factory=Timing)
     status_every_s: float = 0.25
 
     def scenario(self) -> Scenario:
@@ -73,7 +83,6 @@ class WorldConfig:
 @dataclass
 class Counters:
     messages: int = 0
-    rejected: int = 0
     missed_commands: int = 0
     late_commands: int = 0
     lateness_ms: list[float] = field(default_factory=list)
@@ -82,62 +91,94 @@ class Counters:
 
 
 class World:
-    """The world's step logic over a bus (kept small: the math is in Plant, the metrics in Recorder)."""
+    """The world's step logic and its reactions (the math is in Plant, the metrics in the recorders)."""
 
     def __init__(
         self,
         config: WorldConfig,
-        bus: Bus,
-        clock: Callable[[], float] = time.monotonic,
-        wall: Callable[[], float] = time.time,
+        scenario: Scenario,
+        endpoint: Endpoint,
+        *,
+        stopwatch: Stopwatch = stopwatch,
+        progress: Progress | None = None,
     ) -> None:
         self.cfg = config
-        self.bus = bus
-        self.clock = clock
-        self.wall = wall  # Unix time, only to meet the start's t0
-        self.sc = config.scenario()
-        self.keys = Keys(config.run)
-        self.limits = Limits(evaders=self.sc.M, herders=self.sc.N)
-        self.plant = Plant(self.sc)
-        self.rec = Recorder(self.sc)
-        self.erec = EstimationRecorder(self.sc, self.plant.round_every) if self.sc.estimation else None
+        self.sc = scenario
+        self.ep = endpoint
+        self.clock = endpoint.clock
+        self.keys = endpoint.keys
+        self.stopwatch = stopwatch
+        self.progress = progress
+        self.K, self.dt = scenario.steps, scenario.dt_s
+        self.limits = Limits(evaders=scenario.M, herders=scenario.N)
+        endpoint.limits = self.limits
+        self.plant = Plant(scenario)
+        self.rec = Recorder(scenario)
+        self.erec = EstimationRecorder(scenario, self.plant.round_every) if scenario.estimation else None
         self.count = Counters()
         self.alive: set[int] = set()
         self.live: set[int] = set()  # herders taking part (started and not lost)
         self.last_cmd: dict[int, Array] = {}
         self.plans: dict[int, dict[int, Array]] = {}  # herder → step → u̇ (commands received ahead)
         self.events: list[dict[str, Any]] = []
-        self.fusion_records: dict[str, list[Any]] = {
-            "gaps": [],
-            "supports": [],
-            "solve_ms": [],
-            "neighbours": [],
-        }
+        self.fusion: list[FusionRecord] = []
         self.agent_rejected: dict[int, int] = {}
+        self.agent_missed_rounds: dict[int, int] = {}
         self.round_statuses: dict[int, dict[int, HerderStatus]] = {}
         self.host = socket.gethostname()[:64]
-        self.agent_missed_rounds: dict[int, int] = {}
-        self._bad_logged: set[str] = set()
-        self._last_status = -1e9
+        self.mode = ""
+        self.policy: WorldPolicy | None = None
+        self.summary: dict[str, Any] | None = None
         self._responded: set[int] = set()  # herders whose command came since the last tick
+        self._tick_sent = 0.0
+        self._start_deadline = self.clock.now() + config.start_timeout_s
+        self._next_status = self.clock.now()
+        self._t0 = 0.0
+        self._progress_every = max(1, self.K // 100)
 
-    # -- messages -------------------------------------------------------------------------------------
-    def _reject(self, key: str, err: DecodeError) -> None:
-        self.count.rejected += 1
-        if key not in self._bad_logged:
-            self._bad_logged.add(key)
-            log.warning("rejected a message on %s: %s", key, err)
+    # -- the reactor ------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self.summary is not None
 
-    def _publish(self, key: str, payload: bytes, block: bool = False, *, protocol: bool = False) -> None:
-        """Publish; ``protocol`` messages (ticks, measurements) count in comm.messages, monitoring ones not."""
-        self.bus.publish(key, payload, block=block)
-        if protocol:
-            self.count.messages += 1
+    def handle(self, event: Event) -> None:
+        if isinstance(event, LivelinessEvent):
+            self._on_liveness(event)
+        else:
+            _key, msg = event
+            if isinstance(msg, Command):
+                self._on_command(msg)
+            elif isinstance(msg, HerderStatus):
+                self._on_status(msg)
+            elif isinstance(msg, Info):
+                self.count.messages += 1  # information pairs are only validated and counted here
+            elif isinstance(msg, Start):
+                self._on_start(msg)
+            elif isinstance(msg, Stop):
+                self._on_stop(msg)
+        if self.policy is not None and not self.done:
+            self.policy.on_input(self)
 
-    def _poll_liveness(self) -> None:
-        for ev in self.alive_sub.drain():
-            self._on_liveness(ev)
+    def deadline(self) -> float | None:
+        if self.done:
+            return None
+        if self.policy is None:
+            return min(self._start_deadline, self._next_status)
+        return self.policy.deadline()
 
+    def on_time(self, now: float) -> None:
+        if self.policy is not None:
+            self.policy.on_time(self, now)
+            return
+        if now >= self._start_deadline:
+            missing = sorted(set(range(self.sc.N)) - self.alive)
+            raise RunError(
+                f"world: no start within {self.cfg.start_timeout_s:g} s (herders missing: {missing})"
+            )
+        self._status("waiting", alive=len(self.alive), expected=self.sc.N)
+        self._next_status = now + self.cfg.status_every_s
+
+    # -- reactions --------------------------------------------------------------------------------------
     def _on_liveness(self, ev: LivelinessEvent) -> None:
         i = self.keys.parse_alive_key(ev.key)
         if i is None:
@@ -149,332 +190,190 @@ class World:
             if i in self.live:
                 self.live.discard(i)
                 self.events.append({"t": float(self.plant.t), "event": "herder_lost", "herder": i})
-                log.warning(
-                    "herder %d left the roster at t = %.2f s; holding its body still", i, self.plant.t
-                )
-
-    def _status(self, state: str, **detail: Any) -> None:
-        now = self.clock()
-        if state in ("running",) and now - self._last_status < self.cfg.status_every_s:
-            return
-        self._last_status = now
-        msg = WorldStatus(
-            run=self.cfg.run,
-            k=self.plant.k,
-            t=float(self.plant.t),
-            state=state,  # type: ignore[arg-type]
-            detail={"host": self.host, **detail},
-        )
-        self._publish(self.keys.world_status, msg.encode())
-
-    # -- the run ----------------------------------------------------------------------------------------
-    def serve(self) -> dict[str, Any]:
-        """Declare everything, wait for the start, run, publish the verdict; return the summary."""
-        doc = ScenarioDoc(run=self.cfg.run, toml=self.cfg.scenario_toml).encode()
-        k = self.keys
-        with (
-            self.bus.subscribe(k.herders("cmd")) as self.cmd_sub,
-            self.bus.subscribe(k.herders("status")) as self.status_sub,
-            self.bus.subscribe(k.herders("info"), capacity=65536) as self.info_sub,
-            self.bus.subscribe(k.ctl_all) as self.ctl_sub,
-            self.bus.subscribe_liveliness(k.alive_herders, history=True) as self.alive_sub,
-            self.bus.declare_queryable(k.world_scenario, lambda _q: doc),
-            self.bus.declare_token(k.alive_world),
-        ):
-            for key in [k.world_tick, k.world_status] + [k.herder_meas(i) for i in range(self.sc.N)]:
-                self.bus.prepare(key)
-            start = self._wait_start()
-            self.live = set(start.herders) & self.alive if start.herders else set(self.alive)
-            missing = set(start.herders) - self.live
-            if missing:
-                raise RunError(f"world: herders {sorted(missing)} are not alive at the start")
-            if start.mode == "lockstep":
-                t0 = self.clock()
-                self._run_lockstep()
-            else:  # step 0 at the start's t0 (bounded): every process is in its loop by then
-                t0 = self.clock() + min(max(0.0, start.t0 - self.wall()), MAX_START_LEAD_S)
-                self._run_realtime(t0)
-            wall = self.clock() - t0
-            summary = self._summary(start.mode, wall)
-            self._status(
-                "done",
-                success=1.0 if summary["success"] else 0.0,
-                final_error_max_m=summary["final_error_max_m"],
+                log.warning("herder %d left the roster at t = %.2f s; holding its body still", i, self.plant.t)
+        if self.cfg.autostart and self.policy is None and set(range(self.sc.N)) <= self.alive:
+            mode = get_mode(self.cfg.mode)
+            start = Start(
+                run=self.cfg.run, mode=mode.name, t0=self.clock.wall() + mode.start_lead_s,
+                herders=list(range(self.sc.N)),
             )
-            self._publish(k.ctl_stop, Stop(run=self.cfg.run, reason="done").encode(), block=True)
-            if self.cfg.out_dir:
-                write_outputs(Path(self.cfg.out_dir), summary, self.rec, self._series())
-            return summary
+            self.ep.publish(self.keys.ctl_start, start, block=True)
+            self._on_start(start)
 
-    def _wait_start(self) -> Start:
-        deadline = self.clock() + self.cfg.start_timeout_s
-        expected = set(range(self.sc.N))
-        while self.clock() < deadline:
-            self._poll_liveness()
-            for key, payload in self.ctl_sub.drain():
-                try:
-                    msg = decode(payload, run=self.cfg.run, limits=self.limits)
-                except DecodeError as e:
-                    self._reject(key, e)
-                    continue
-                if isinstance(msg, Start):
-                    return msg
-                if isinstance(msg, Stop):
-                    raise RunError(f"world: stopped before the start ({msg.reason})")
-            if self.cfg.autostart and expected <= self.alive:
-                lead = REALTIME_START_LEAD_S if self.cfg.mode == "realtime" else 0.0
-                start = Start(
-                    run=self.cfg.run,
-                    mode=cast(RunMode, self.cfg.mode),
-                    t0=self.wall() + lead,
-                    herders=sorted(expected),
-                )
-                self._publish(self.keys.ctl_start, start.encode(), block=True)
-                return start
-            self._status("waiting", alive=len(self.alive), expected=self.sc.N)
-            ev = self.alive_sub.recv(0.05)  # wake on liveliness changes, bounded
-            if ev is not None:
-                self._on_liveness(ev)
-        missing = sorted(expected - self.alive)
-        raise RunError(f"world: no start within {self.cfg.start_timeout_s:g} s (herders missing: {missing})")
+    def _on_start(self, start: Start) -> None:
+        if self.policy is not None:
+            return  # our own autostart coming back, or a repeated start
+        mode = get_mode(start.mode)
+        self.live = set(start.herders) & self.alive
+        missing = set(start.herders) - self.live
+        if missing:
+            raise RunError(f"world: herders {sorted(missing)} are not alive at the start")
+        self.mode = mode.name
+        self._responded = set(self.live)  # commands before the first tick are not timed
+        self._t0 = self.stopwatch()
+        self.policy = mode.world(self.cfg.timing)
+        self.policy.begin(self, start)
 
-    def _check_stop(self) -> None:
-        for key, payload in self.ctl_sub.drain():
-            try:
-                msg = decode(payload, run=self.cfg.run, limits=self.limits)
-            except DecodeError as e:
-                self._reject(key, e)
-                continue
-            if isinstance(msg, Stop) and msg.reason != "done":
-                raise RunError(f"world: stopped ({msg.reason})")
+    def _on_stop(self, stop: Stop) -> None:
+        if stop.reason == "done":
+            return  # our own
+        raise RunError(f"world: stopped ({stop.reason})" if self.policy else f"world: stopped before the start ({stop.reason})")
 
-    def _publish_tick(self) -> float:
-        p = self.plant
-        x_ref, xd, _ = self.sc_refs_at(p.t)
-        tick = Tick(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
-        sent = self.clock()
-        self._responded = set()
-        self._publish(self.keys.world_tick, tick.encode(), protocol=True)
-        if p.is_round():
-            for i, (idx, z) in p.measure_all(sorted(self.live)).items():
-                m = Measurement(run=self.cfg.run, k=p.k, herder=i, indices=idx, z=z, R=self.sc.estimation.R)  # type: ignore[union-attr]
-                self._publish(self.keys.herder_meas(i), m.encode(), protocol=True)
-        return sent
-
-    def sc_refs_at(self, t: float) -> tuple[Array, Array, Array]:
-        _y, ref, yd, ydd = self.plant.goal.outputs(self.plant.x, t)
-        if self.plant.goal.kind == "individual":
-            return ref, yd, ydd
-        g = self.plant.goal.group_of(self.sc.M)
-        return ref[g], yd[g], ydd[g]
-
-    def _collect(self, k: int, statuses: dict[int, HerderStatus], sent: float) -> None:
-        for key, payload in self.cmd_sub.drain():
-            try:
-                c = decode(payload, run=self.cfg.run, expect=Command, limits=self.limits)
-            except DecodeError as e:
-                self._reject(key, e)
-                continue
-            self._on_command(c, k, sent)
-        for key, payload in self.status_sub.drain():
-            try:
-                s = decode(payload, run=self.cfg.run, expect=HerderStatus, limits=self.limits)
-            except DecodeError as e:
-                self._reject(key, e)
-                continue
-            self._on_status(s, statuses, k)
-        for key, payload in self.info_sub.drain():  # information pairs are only validated and counted here
-            try:
-                decode(payload, run=self.cfg.run, expect=InfoPair, limits=self.limits)
-            except DecodeError as e:
-                self._reject(key, e)
-                continue
-            self.count.messages += 1
-
-    def _on_command(self, c: Command, k: int, sent: float) -> None:
-        """File a command's steps (its own and its plan's) from the open step k on; count latency (from the
-        last tick to each herder's next command) and lateness.
-
-        A command that starts before step k arrived late: it is counted, and only its rows for steps >= k
-        are kept (the plan part may still be useful).
-        """
+    def _on_command(self, c: Command) -> None:
+        """File a command's steps (its own and its plan's) from the open step on; count latency (from the
+        last tick to each herder's next command) and lateness. A command that starts before the open step
+        arrived late: it is counted, and only its rows from the open step on are kept."""
         if c.herder not in self.live:
             return
+        k = self.plant.k
         if c.k < k:
             self.count.late_commands += 1
         else:
             self.count.messages += 1
         if c.herder not in self._responded:  # the herder's first command since the last tick
             self._responded.add(c.herder)
-            self.count.lateness_ms.append((self.clock() - sent) * 1e3)
+            self.count.lateness_ms.append((self.clock.now() - self._tick_sent) * 1e3)
         plan = self.plans.setdefault(c.herder, {})
         plan[c.k] = c.udot
         for j, row in enumerate(c.plan, start=c.k + 1):
             plan[j] = row
-        if c.k < k:
-            for j in range(c.k, k):
-                plan.pop(j, None)
+        for j in range(c.k, k):
+            plan.pop(j, None)
 
-    def _covered(self, i: int, k: int) -> bool:
-        """Whether herder i's command for step k is in."""
-        return k in self.plans.get(i, ())
-
-    def _on_status(self, st: HerderStatus, statuses: dict[int, HerderStatus], k: int) -> None:
+    def _on_status(self, st: HerderStatus) -> None:
         self.agent_rejected[st.herder] = max(self.agent_rejected.get(st.herder, 0), st.rejected)
-        self.agent_missed_rounds[st.herder] = max(
-            self.agent_missed_rounds.get(st.herder, 0), st.missed_rounds
-        )
+        self.agent_missed_rounds[st.herder] = max(self.agent_missed_rounds.get(st.herder, 0), st.missed_rounds)
         if st.gossip_age_ms > 0:
             self.count.gossip_age_ms.append(st.gossip_age_ms)
-        if st.k == k and st.herder in self.live:
-            statuses[st.herder] = st
         if self.plant.is_round(st.k) and st.k <= self.plant.k and st.herder in self.live:
             self.round_statuses.setdefault(st.k, {})[st.herder] = st  # late ones too (realtime)
 
-    def _record_round(self, k: int) -> None:
-        """Record the herders' posteriors of round tick k (whatever statuses came for it) against tick k's truth."""
+    # -- the step logic the mode sequences (runtime.modes.WorldSteps) -------------------------------------
+    @property
+    def k(self) -> int:
+        return self.plant.k
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def wall(self) -> float:
+        return self.clock.wall()
+
+    def is_round(self, k: int) -> bool:
+        """Whether step k is a round tick whose statuses the verdict needs (estimating scenarios only)."""
+        return self.erec is not None and self.plant.is_round(k)
+
+    def record_truth(self) -> None:
+        self.rec.record(self.plant.k, self.plant.x, self.plant.u, self.plant.goal)
+
+    def covered(self, k: int) -> bool:
+        """Whether every live herder's command for step k is in."""
+        return all(k in self.plans.get(i, ()) for i in self.live)
+
+    def waiting_for(self, k: int) -> set[int]:
+        """Live herders whose command for k (k < K), or whose status of round k, is still missing."""
+        need_cmd, need_status = k < self.K, self.is_round(k)
+        statuses = self.round_statuses.get(k, {})
+        return {
+            i
+            for i in self.live
+            if (need_cmd and k not in self.plans.get(i, ())) or (need_status and i not in statuses)
+        }
+
+    def publish_tick(self) -> None:
+        p = self.plant
+        x_ref, xd = self._refs_at(p.t)
+        tick = Tick(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
+        self._tick_sent = self.clock.now()
+        self._responded = set()
+        self.ep.publish(self.keys.world_tick, tick)
+        self.count.messages += 1
+        if p.is_round():
+            R = self.sc.estimation.R  # type: ignore[union-attr]
+            for i, (idx, z) in p.measure_all(sorted(self.live)).items():
+                m = Measurement(run=self.cfg.run, k=p.k, herder=i, indices=idx, z=z, R=R)
+                self.ep.publish(self.keys.herder_meas(i), m)
+                self.count.messages += 1
+
+    def _refs_at(self, t: float) -> tuple[Array, Array]:
+        _y, ref, yd, _ydd = self.plant.goal.outputs(self.plant.x, t)
+        if self.plant.goal.kind == "individual":
+            return ref, yd
+        g = self.plant.goal.group_of(self.sc.M)
+        return ref[g], yd[g]
+
+    def count_missed(self, herders: set[int], *, log_timeout_s: float | None = None) -> None:
+        missed = {i for i in herders if self.plant.k < self.K and self.plant.k not in self.plans.get(i, ())}
+        self.count.missed_commands += len(missed)
+        if herders and log_timeout_s is not None:
+            log.warning("tick %d: nothing from herders %s within %.1f s", self.plant.k, sorted(herders), log_timeout_s)
+
+    def note_tick_lateness(self, seconds: float) -> None:
+        self.count.tick_lateness_ms.append(seconds * 1e3)
+
+    def integrate(self) -> None:
+        """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
+        k = self.plant.k
+        udot = np.zeros((self.sc.N, 2))
+        for i in self.live:
+            c = self.plans.get(i, {}).pop(k, None)
+            if c is None:
+                c = self.last_cmd.get(i)
+            if c is not None:
+                udot[i] = c
+                self.last_cmd[i] = c
+        self.plant.step(udot)  # lost herders (and never-heard ones) stand still
+        self._status("running")
+        if self.progress is not None and k % self._progress_every == 0:
+            self.progress(k, self.K)
+
+    def close_round(self, k: int) -> None:
+        """Record the herders' posteriors of round tick k (whatever statuses came for it) against its truth."""
         statuses = self.round_statuses.pop(k, {})
         if self.erec is None or not statuses:
             return
         ids = np.array(sorted(statuses))
-        xi = np.stack(
-            [
-                np.concatenate([np.asarray(statuses[i].x_hat).ravel(), np.asarray(statuses[i].u_hat).ravel()])
-                for i in ids
-            ]
-        )
+        xi = np.stack([stack(statuses[i].x_hat, statuses[i].u_hat) for i in ids])
         nees_row = np.array([np.nan if statuses[i].nees is None else statuses[i].nees for i in ids])
         self.erec.record(k, xi, self.rec.x[k], self.rec.u[k], ids, nees=nees_row)
-        for i in ids:
-            st = statuses[i]
-            self.fusion_records["gaps"].append(st.gap)
-            self.fusion_records["supports"].append(int(np.sum(np.asarray(st.lam) > 1e-9)))
-            self.fusion_records["solve_ms"].append(st.solve_ms)
-            self.fusion_records["neighbours"].append(len(st.neighbours))
+        self.fusion.extend(_fusion_record(statuses[i]) for i in ids)
 
-    def _step(self) -> None:
-        """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
-        k = self.plant.k
-        udot = np.zeros((self.sc.N, 2))
-        for i in range(self.sc.N):
-            if i in self.live:
-                c = self.plans.get(i, {}).pop(k, None)
-                if c is None:
-                    c = self.last_cmd.get(i)
-                if c is not None:
-                    udot[i] = c
-                    self.last_cmd[i] = c
-        self.plant.step(udot)  # lost herders (and never-heard ones) stand still
+    def close_all_rounds(self) -> None:
+        for k in sorted(self.round_statuses):
+            self.close_round(k)
 
-    def _run_lockstep(self) -> None:
-        """Per step k: publish tick k unless every live herder's command for k is already in (planned ahead
-        at the last round), wait for the missing commands (and the round statuses), integrate."""
-        K = self.sc.steps
-        for k in range(K + 1):
-            self.rec.record(k, self.plant.x, self.plant.u, self.plant.goal)
-            self._poll_liveness()
-            self._check_stop()
-            statuses: dict[int, HerderStatus] = {}
-            self._collect(k, statuses, self.clock())
-            need_cmd = k < K
-            need_status = self.erec is not None and self.plant.is_round(k)
-            if need_cmd and not need_status and all(self._covered(i, k) for i in self.live):
-                self._step()  # planned ahead: no tick, no wait
-                self._status("running")
-                continue
-            sent = self._publish_tick()
-            deadline = self.clock() + self.cfg.cmd_timeout_s
-            while True:
-                self._collect(k, statuses, sent)
-                waiting = {
-                    i
-                    for i in self.live
-                    if (need_cmd and not self._covered(i, k)) or (need_status and i not in statuses)
-                }
-                if not waiting:
-                    break
-                if self.clock() >= deadline:
-                    self.count.missed_commands += len(waiting)
-                    self._poll_liveness()
-                    log.warning(
-                        "tick %d: no command from herders %s within %.1f s",
-                        k,
-                        sorted(waiting),
-                        self.cfg.cmd_timeout_s,
-                    )
-                    break
-                cmd_missing = need_cmd and any(not self._covered(i, k) for i in waiting)
-                got = self.cmd_sub.recv(0.02) if cmd_missing else self.status_sub.recv(0.02)
-                if got is not None:
-                    self._requeue(got, statuses, k, sent)
-                self._poll_liveness()
-            self._record_round(k)
-            if k < K:
-                self._step()
-            self._status("running")
+    def finish(self) -> None:
+        """The run is over: the verdict (summary), the final status, the stop, the outputs."""
+        summary = self._summary(self.stopwatch() - self._t0)
+        self._status("done", success=1.0 if summary["success"] else 0.0, final_error_max_m=summary["final_error_max_m"])
+        self.ep.publish(self.keys.ctl_stop, Stop(run=self.cfg.run, reason="done"), block=True)
+        if self.cfg.out_dir:
+            write_outputs(Path(self.cfg.out_dir), summary, self.rec, self.series())
+        if self.progress is not None:
+            self.progress(self.K, self.K)
+        self.summary = summary
 
-    def _requeue(
-        self, got: tuple[str, bytes], statuses: dict[int, HerderStatus], k: int, sent: float
-    ) -> None:
-        """Handle one sample taken by a blocking recv exactly as _collect would."""
-        key, payload = got
-        try:
-            msg = decode(payload, run=self.cfg.run, limits=self.limits)
-        except DecodeError as e:
-            self._reject(key, e)
+    # -- reporting --------------------------------------------------------------------------------------
+    def _status(self, state: str, **detail: Any) -> None:
+        now = self.clock.now()
+        if state == "running" and now < self._next_status:
             return
-        if isinstance(msg, Command):
-            self._on_command(msg, k, sent)
-        elif isinstance(msg, HerderStatus):
-            self._on_status(msg, statuses, k)
-        elif not isinstance(msg, Command | HerderStatus):
-            self._reject(key, DecodeError(f"unexpected {type(msg).__name__} on {key}"))
+        self._next_status = now + self.cfg.status_every_s
+        msg = WorldStatus(
+            run=self.cfg.run, k=self.plant.k, t=float(self.plant.t), state=state,  # type: ignore[arg-type]
+            detail={"host": self.host, **detail},
+        )
+        self.ep.publish(self.keys.world_status, msg)
 
-    def _run_realtime(self, t_start: float) -> None:
-        """Wall-clock steps: at each due time close step k-1 with the commands in by then (planned rows
-        included; a missing one is counted and the last reused), then publish tick k where a command for it
-        is still missing (and at every round tick, with the measurements)."""
-        K, dt = self.sc.steps, self.sc.dt_s
-        statuses: dict[int, HerderStatus] = {}
-        sent = t_start
-        self._responded = set(self.live)  # commands before the first tick are not timed
-        for k in range(K + 1):
-            due = t_start + k * dt
-            while (now := self.clock()) < due:  # until tick k is due, take tick k-1's commands as they come
-                got = self.cmd_sub.recv(due - now)
-                if got is not None:  # (before step 0: plans sent ahead of the start)
-                    self._requeue(got, statuses, max(k - 1, 0), sent)
-            self.count.tick_lateness_ms.append((self.clock() - due) * 1e3)
-            if k > 0:  # close tick k-1: whatever arrived by now
-                self._collect(k - 1, statuses, sent)
-                missing = {i for i in self.live if not self._covered(i, k - 1)}
-                self.count.missed_commands += len(missing)
-                self._step()
-            self.rec.record(k, self.plant.x, self.plant.u, self.plant.goal)
-            self._poll_liveness()
-            self._check_stop()
-            statuses = {}
-            self._collect(k, statuses, sent)
-            if k == K or self.plant.is_round(k) or not all(self._covered(i, k) for i in self.live):
-                sent = self._publish_tick()
-            self._status("running")
-        # give the last round's statuses time to come in (agents gossip after commanding in realtime)
-        end = self.clock() + max(dt, 0.25)
-        while self.clock() < end:
-            self._collect(K, statuses, sent)
-            time.sleep(0.001)
-        for k_round in sorted(self.round_statuses):
-            self._record_round(k_round)
-
-    # -- verdict ------------------------------------------------------------------------------------------
-    def _summary(self, mode: str, wall: float) -> dict[str, Any]:
+    def _summary(self, wall: float) -> dict[str, Any]:
         c = self.count
+        herders_rejected = sum(self.agent_rejected.values())
         extra: dict[str, Any] = {
             "comm": {
                 "messages": c.messages,
-                "dropped": self.cmd_sub.dropped + self.status_sub.dropped,
-                "rejected": c.rejected + sum(self.agent_rejected.values()),
-                "rejected_by_world": c.rejected,
+                "dropped": self.ep.dropped("cmd", "status"),
+                "rejected": self.ep.rejected_total + herders_rejected,
+                "rejected_by_world": self.ep.rejected_total,
                 "rejected_by_herders": dict(sorted(self.agent_rejected.items())),
             },
             "runtime": {
@@ -491,48 +390,63 @@ class World:
         }
         est = self.sc.estimation
         if self.erec is not None and est is not None:
-            noise = float(np.sqrt(est.R))
-            extra["estimation"] = self.erec.summary(noise, 2 * (self.sc.M + self.sc.N))
-            fr = self.fusion_records
-            extra["fusion"] = fusion_summary(
-                est.solver, est.fusion, fr["gaps"], fr["supports"], fr["solve_ms"], fr["neighbours"]
-            )
+            extra["estimation"] = self.erec.summary(float(np.sqrt(est.R)), 2 * (self.sc.M + self.sc.N))
+            extra["fusion"] = fusion_summary(est.solver, est.fusion, self.fusion)
             extra["linearisation"] = est.linearisation
-        s = summarize(self.rec, mode=mode, wall_time_s=wall, extra=extra)
+        s = summarize(self.rec, mode=self.mode, wall_time_s=wall, extra=extra)
         s["events"] = sorted(s["events"] + self.events, key=lambda e: e["t"])
         return s
 
-    def _series(self) -> dict[str, Array]:
+    def series(self) -> dict[str, Array]:
+        """The estimation time series for timeseries.npz (empty without estimation)."""
         if self.erec is None or self.sc.estimation is None:
             return {}
         return self.erec.series(float(np.sqrt(self.sc.estimation.R)))
+
+
+def _fusion_record(st: HerderStatus) -> FusionRecord:
+    support = int(np.count_nonzero(np.asarray(st.lam) > SUPPORT_TOL))
+    return FusionRecord(gap=st.gap, support=support, solve_ms=st.solve_ms, neighbours=len(st.neighbours))
 
 
 def _pct(v: list[float], q: float) -> float | None:
     return float(np.percentile(v, q)) if v else None
 
 
-def run_world(
-    config: WorldConfig,
-    bus: Bus,
-    clock: Callable[[], float] = time.monotonic,
-    wall: Callable[[], float] = time.time,
-) -> dict[str, Any]:
+def subscribe(endpoint: Endpoint) -> None:
+    """The world's subscriptions (all into its one event stream)."""
+    k = endpoint.keys
+    endpoint.subscribe(k.herders("cmd"), Command, tag="cmd")
+    endpoint.subscribe(k.herders("status"), HerderStatus, tag="status")
+    endpoint.subscribe(k.herders("info"), Info, capacity=65536, tag="info")
+    endpoint.subscribe(k.ctl_all, Start, Stop, tag="ctl")
+    endpoint.subscribe_liveliness(k.alive_herders, history=True)
+
+
+def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict[str, Any]:
     """Run the world of one run over ``bus`` until the end; returns the summary (also written to out_dir).
 
     On any error the world tells the run (``world/status`` state ``failed`` with the reason) before raising.
     """
-    world = World(config, bus, clock, wall)
-    try:
-        return world.serve()
-    except BaseException as e:
-        with contextlib.suppress(Exception):
-            msg = WorldStatus(
-                run=config.run,
-                k=world.plant.k,
-                t=float(world.plant.t),
-                state="failed",
-                detail={"error": f"{type(e).__name__}: {e}"[:1000]},
-            )
-            bus.publish(world.keys.world_status, msg.encode(), block=True)
-        raise
+    clock = clock if clock is not None else WallClock()
+    sc = config.scenario()
+    doc = ScenarioDoc(run=config.run, toml=config.scenario_toml).encode()
+    with Endpoint(bus, config.run, clock) as ep:
+        world = World(config, sc, ep)
+        try:
+            subscribe(ep)
+            k = ep.keys
+            with bus.declare_queryable(k.world_scenario, lambda _q: doc), bus.declare_token(k.alive_world):
+                for key in [k.world_tick, k.world_status] + [k.herder_meas(i) for i in range(sc.N)]:
+                    bus.prepare(key)
+                serve(world, ep, clock)
+            assert world.summary is not None
+            return world.summary
+        except BaseException as e:
+            with contextlib.suppress(Exception):
+                msg = WorldStatus(
+                    run=config.run, k=world.plant.k, t=float(world.plant.t), state="failed",
+                    detail={"error": f"{type(e).__name__}: {e}"[:1000]},
+                )
+                bus.publish(k.world_status, msg.encode(), block=True)
+            raise

@@ -1,0 +1,152 @@
+"""Driving processes: one blocking loop per OS process, or many processes on one virtual clock.
+
+A process (the world, a herder agent) is a :class:`Process`: it reacts to events (:meth:`Process.handle`) and
+to its own deadline (:meth:`Process.deadline` / :meth:`Process.on_time`), and says when it is ``done``. It
+never waits itself. Two drivers run the same processes:
+
+- :func:`serve` — a real process: ``endpoint.next(until the deadline)`` → handle → repeat, on the process's
+  clock (the wall clock in production).
+- :class:`VirtualRun` — any number of processes in one thread over an in-memory network, on a
+  :class:`~cic_swarm.runtime.clock.VirtualClock`: every ready event is handled (processes in a fixed order),
+  then time jumps to the next deadline or delivery. With a :data:`DelayModel` the network delays (or drops)
+  every sample by a modelled latency, so the realtime protocol runs deterministically, independent of the
+  machine's load. ``cic-swarm sim`` is a virtual run of the world and every agent.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TypeAlias
+
+from cic_swarm.errors import RunError
+from cic_swarm.runtime.clock import Clock, VirtualClock
+from cic_swarm.runtime.endpoint import Endpoint, Event
+from cic_swarm.transport.bus import InMemoryNetwork, Sink
+
+__all__ = ["DelayModel", "Process", "VirtualRun", "serve"]
+
+IDLE_WAIT_S = 1.0
+"""Longest single wait of a process that has no deadline (it re-checks ``done`` at least this often)."""
+
+DelayModel: TypeAlias = Callable[[str, str, str], "float | None"]
+"""``delay(key, sender, receiver)`` → seconds until the sample is delivered, or ``None`` to drop it."""
+
+
+class Process(Protocol):
+    """A reactor: what :func:`serve` and :class:`VirtualRun` drive."""
+
+    @property
+    def done(self) -> bool:
+        """True once the process has finished (its driver stops)."""
+        ...
+
+    def handle(self, event: Event) -> None:
+        """React to one event (a validated message, or a roster change)."""
+        ...
+
+    def deadline(self) -> float | None:
+        """The clock time at which :meth:`on_time` must run, or ``None`` (nothing due)."""
+        ...
+
+    def on_time(self, now: float) -> None:
+        """The deadline has come; the process must move it (or finish)."""
+        ...
+
+
+def serve(process: Process, endpoint: Endpoint, clock: Clock) -> None:
+    """Run ``process`` on its endpoint's event stream until it is done (the loop of a real process)."""
+    while not process.done:
+        due = process.deadline()
+        now = clock.now()
+        if due is not None and now >= due:
+            process.on_time(now)
+            continue
+        event = endpoint.next(IDLE_WAIT_S if due is None else min(IDLE_WAIT_S, due - now))
+        if event is not None:
+            process.handle(event)
+
+
+@dataclass(order=True)
+class _Delivery:
+    t: float
+    seq: int
+    sink: Sink[Any] = field(compare=False)
+    item: Any = field(compare=False)
+
+
+class VirtualRun:
+    """Processes on one virtual clock over one in-memory network (see the module docstring).
+
+    Parameters
+    ----------
+    clock
+        The virtual clock every process of the run was given.
+    network
+        The in-memory network their endpoints publish on.
+    delay
+        Network latency model; ``None``: every sample is delivered at once (in publication order).
+    """
+
+    def __init__(self, clock: VirtualClock, network: InMemoryNetwork, delay: DelayModel | None = None) -> None:
+        self.clock = clock
+        self.network = network
+        self.delay = delay
+        self.dropped = 0
+        self._procs: list[tuple[Process, Endpoint]] = []
+        self._heap: list[_Delivery] = []
+        self._seq = itertools.count()
+        network.deliver = self._deliver if delay is not None else None
+
+    def add(self, process: Process, endpoint: Endpoint) -> None:
+        """Drive ``process``, whose events arrive on ``endpoint`` (processes run in the order added)."""
+        self._procs.append((process, endpoint))
+
+    def _deliver(self, sink: Sink[Any], item: Any, sender: str, receiver: str) -> None:
+        assert self.delay is not None
+        d = self.delay(item[0], sender, receiver)
+        if d is None:
+            self.dropped += 1
+            return
+        heapq.heappush(self._heap, _Delivery(self.clock.now() + max(0.0, d), next(self._seq), sink, item))
+
+    def _step_ready(self) -> bool:
+        """Handle every event ready now and every deadline that has come; whether anything happened."""
+        progressed = False
+        for process, endpoint in self._procs:
+            while not process.done and (event := endpoint.try_next()) is not None:
+                process.handle(event)
+                progressed = True
+            due = None if process.done else process.deadline()
+            if due is not None and due <= self.clock.now():
+                process.on_time(self.clock.now())
+                progressed = True
+        return progressed
+
+    def run(self, until_s: float | None = None) -> None:
+        """Run until every process is done (or virtual time reaches ``until_s``).
+
+        Raises
+        ------
+        RunError
+            If no process is done and none has anything left to do (a protocol deadlock).
+        """
+        while not all(p.done for p, _ in self._procs):
+            if self._step_ready():
+                continue
+            times = [d for p, _ in self._procs if not p.done and (d := p.deadline()) is not None]
+            if self._heap:
+                times.append(self._heap[0].t)
+            if not times:
+                waiting = [type(p).__name__ for p, _ in self._procs if not p.done]
+                raise RunError(f"virtual run deadlocked: {waiting} wait with no deadline and nothing in flight")
+            t_next = min(times)
+            if until_s is not None and t_next > until_s:
+                self.clock.advance_to(until_s)
+                return
+            self.clock.advance_to(t_next)
+            while self._heap and self._heap[0].t <= self.clock.now():
+                d = heapq.heappop(self._heap)
+                d.sink.put(d.item)

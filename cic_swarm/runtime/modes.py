@@ -1,0 +1,305 @@
+"""Stepping modes: when the world steps and when a herder commands (runtime.md §4) — one object per side.
+
+A mode is a name, a start lead, and two policies: a :class:`WorldPolicy` that decides when the world
+publishes a tick and integrates, and an :class:`AgentPolicy` that decides what a herder does at a tick and
+when a round is over. The world and the agents expose their step logic (:class:`WorldSteps`,
+:class:`HerderSteps`); the policies only sequence it. Modes are chosen once, by name (``Start.mode``), from
+:data:`MODES`; adding one is one :class:`Mode` here and its test.
+
+- ``lockstep``: the world waits (bounded) for every live herder's command for a step — and at a round tick
+  for its status — before integrating; herders fuse a round (bounded wait for the pairs) before commanding.
+  Same seed ⇒ same result, and the same numbers as ``cic-swarm sim`` (which is this mode on a virtual clock).
+- ``realtime``: the world steps on its clock every dt whatever has arrived (a missing command reuses the
+  last); a herder's commands reach past the next round tick, so a round's fusion never delays a command: it
+  is fused on the round's prior when the pairs are in (or at a deadline) and the plan is sent again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final, Protocol
+
+from cic_swarm.errors import ConfigError
+from cic_swarm.transport.messages import Start, Tick
+
+__all__ = [
+    "MODES",
+    "AgentPolicy",
+    "HerderSteps",
+    "Mode",
+    "WorldPolicy",
+    "WorldSteps",
+    "get_mode",
+    "plan_end",
+]
+
+MAX_START_LEAD_S: Final = 10.0
+"""A start's t0 further ahead than this is taken as this (a skewed clock must not stall the run)."""
+
+
+# ---------------------------------------------------------------------------------------------------------
+# What the policies see of the world and of a herder
+# ---------------------------------------------------------------------------------------------------------
+class WorldSteps(Protocol):
+    """The world's step logic (see :class:`cic_swarm.world.main.World`)."""
+
+    K: int
+    dt: float
+
+    @property
+    def k(self) -> int:
+        """The open step: the truth is at step k, its commands are being collected."""
+        ...
+
+    def now(self) -> float: ...
+    def wall(self) -> float: ...
+    def record_truth(self) -> None: ...
+    def is_round(self, k: int) -> bool: ...
+    def covered(self, k: int) -> bool: ...
+    def waiting_for(self, k: int) -> set[int]: ...
+    def publish_tick(self) -> None: ...
+    def count_missed(self, herders: set[int], *, log_timeout_s: float | None = None) -> None: ...
+    def note_tick_lateness(self, seconds: float) -> None: ...
+    def integrate(self) -> None: ...
+    def close_round(self, k: int) -> None: ...
+    def close_all_rounds(self) -> None: ...
+    def finish(self) -> None: ...
+
+
+class HerderSteps(Protocol):
+    """A herder agent's step logic (see :class:`cic_swarm.agent.main.Agent`)."""
+
+    K: int
+    dt: float
+    round_every: int
+    planned_to: int
+
+    def is_round(self, k: int) -> bool: ...
+    def horizon(self, k: int) -> int: ...
+    def estimating(self) -> bool: ...
+    def open_round(self, tick: Tick, wait_s: float) -> None: ...
+    def finish_round(self) -> tuple[int, float | None, float]: ...
+    def command_stretch(self, tick: Tick, *, fused: tuple[float | None, float] | None = None) -> None: ...
+    def command_first(self, tick: Tick) -> None: ...
+    def plan_from_prior(self, tick: Tick, end: int) -> None: ...
+    def replan_after_round(self, tick: Tick, end: int, nees: float | None, age: float) -> None: ...
+    def plan_ahead_of_start(self, end: int) -> None: ...
+
+
+class WorldPolicy(Protocol):
+    def begin(self, world: WorldSteps, start: Start) -> None: ...
+    def on_input(self, world: WorldSteps) -> None: ...
+    def deadline(self) -> float | None: ...
+    def on_time(self, world: WorldSteps, now: float) -> None: ...
+
+
+class AgentPolicy(Protocol):
+    def begin(self, agent: HerderSteps) -> None: ...
+    def on_tick(self, agent: HerderSteps, tick: Tick) -> None: ...
+    def on_round_ready(self, agent: HerderSteps, tick: Tick) -> None: ...
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The bounded waits of a run (picklable; every value in seconds)."""
+
+    cmd_timeout_s: float = 2.0
+    """lockstep world: wait this long for a herder's command (or round status) before counting a miss."""
+    lockstep_round_wait_s: float = 2.0
+    """lockstep herder: wait this long for the measurement, then for the neighbours' pairs of a round."""
+    realtime_round_wait_s: float = 0.08
+    """realtime herder: fuse with what has arrived by then (less than the 0.1 s round)."""
+    linger_s: float = 0.25
+    """realtime world: after the last tick, how long the last round's statuses may still come in."""
+
+
+# ---------------------------------------------------------------------------------------------------------
+# lockstep
+# ---------------------------------------------------------------------------------------------------------
+class LockstepWorld:
+    """Per step: integrate at once if every live herder's command is in (planned ahead) and no round status
+    is due; else publish the tick and wait — bounded — for the missing commands and statuses."""
+
+    def __init__(self, timing: Timing) -> None:
+        self.timeout_s = timing.cmd_timeout_s
+        self._deadline: float | None = None
+
+    def begin(self, world: WorldSteps, start: Start) -> None:
+        self._open(world)
+
+    def _open(self, world: WorldSteps) -> None:
+        while True:
+            k = world.k
+            world.record_truth()
+            if k < world.K and not world.is_round(k) and world.covered(k):
+                world.integrate()  # planned ahead: no tick, no wait
+                continue
+            world.publish_tick()
+            self._deadline = world.now() + self.timeout_s
+            return
+
+    def on_input(self, world: WorldSteps) -> None:
+        if self._deadline is not None and not world.waiting_for(world.k):
+            self._close(world)
+
+    def deadline(self) -> float | None:
+        return self._deadline
+
+    def on_time(self, world: WorldSteps, now: float) -> None:
+        world.count_missed(world.waiting_for(world.k), log_timeout_s=self.timeout_s)
+        self._close(world)
+
+    def _close(self, world: WorldSteps) -> None:
+        self._deadline = None
+        k = world.k
+        world.close_round(k)
+        if k < world.K:
+            world.integrate()
+            self._open(world)
+        else:
+            world.finish()
+
+
+class LockstepAgent:
+    """At a round tick: fuse the round (bounded wait), then command to the next round tick; else command."""
+
+    def __init__(self, timing: Timing) -> None:
+        self.wait_s = timing.lockstep_round_wait_s
+
+    def begin(self, agent: HerderSteps) -> None:
+        pass
+
+    def on_tick(self, agent: HerderSteps, tick: Tick) -> None:
+        if agent.is_round(tick.k):
+            agent.open_round(tick, self.wait_s)
+        else:
+            agent.command_stretch(tick)
+
+    def on_round_ready(self, agent: HerderSteps, tick: Tick) -> None:
+        _r, nees, age = agent.finish_round()
+        agent.command_stretch(tick, fused=(nees, age))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# realtime
+# ---------------------------------------------------------------------------------------------------------
+def reach(round_every: int) -> int:
+    """How far past its round tick a realtime plan reaches — through the next round tick and half a round
+    beyond it, so a next round whose fusion comes up to half a round late still delays no command."""
+    return round_every + max(1, round_every // 2)
+
+
+def plan_end(k: int, K: int, round_every: int) -> int:
+    """The last step a realtime plan made at round tick k commands (never the last tick K, which has none)."""
+    return min(k + reach(round_every), K - 1)
+
+
+class RealtimeWorld:
+    """Steps on the clock, every dt from the start's t0: close step k-1 with whatever commands are in (a
+    missing one is counted, the last reused), then publish tick k where a command is missing or a round is
+    due. After the last tick, the last statuses may still come in for ``linger_s``."""
+
+    def __init__(self, timing: Timing) -> None:
+        self.linger_s = timing.linger_s
+        self._k = 0
+        self._t_start = 0.0
+        self._deadline: float | None = None
+
+    def begin(self, world: WorldSteps, start: Start) -> None:
+        lead = min(max(0.0, start.t0 - world.wall()), MAX_START_LEAD_S)
+        self._t_start = world.now() + lead  # step 0 at the start's t0: every process is in its loop by then
+        self._deadline = self._t_start
+
+    def on_input(self, world: WorldSteps) -> None:
+        pass
+
+    def deadline(self) -> float | None:
+        return self._deadline
+
+    def on_time(self, world: WorldSteps, now: float) -> None:
+        k = self._k
+        if k > world.K:  # the linger is over
+            self._deadline = None
+            world.close_all_rounds()
+            world.finish()
+            return
+        due = self._t_start + k * world.dt
+        world.note_tick_lateness(now - due)
+        if k > 0:
+            world.count_missed(world.waiting_for(k - 1))
+            world.integrate()
+        world.record_truth()
+        if k == world.K or world.is_round(k) or not world.covered(k):
+            world.publish_tick()
+        self._k = k + 1
+        self._deadline = due + world.dt if self._k <= world.K else now + max(world.dt, self.linger_s)
+
+
+class RealtimeAgent:
+    """Commands never wait for gossip: at a round tick the plan from the prior is already with the world
+    (only the first round commands first); the round is fused on its prior when its pairs are in (or at a
+    short deadline) and the plan is sent again from the posterior."""
+
+    def __init__(self, timing: Timing) -> None:
+        self.wait_s = timing.realtime_round_wait_s
+
+    def begin(self, agent: HerderSteps) -> None:
+        # Step 0's plan follows from the shared initial estimate alone: send it ahead of step 0 (the start is
+        # scheduled a little ahead), so the first round — the slowest, every herder starts it cold — delays
+        # no command.
+        if agent.estimating() and agent.K > 0:
+            agent.plan_ahead_of_start(plan_end(0, agent.K, agent.round_every) + 1)
+
+    def on_tick(self, agent: HerderSteps, tick: Tick) -> None:
+        k = tick.k
+        if not agent.is_round(k):
+            agent.command_stretch(tick)
+            return
+        first = agent.planned_to < k
+        if first:
+            agent.command_first(tick)
+        agent.open_round(tick, self.wait_s)
+        if first and agent.horizon(k) > 1:  # and a plan from the prior, until the round's own plan comes
+            agent.plan_from_prior(tick, plan_end(k, agent.K, agent.round_every))
+
+    def on_round_ready(self, agent: HerderSteps, tick: Tick) -> None:
+        _r, nees, age = agent.finish_round()
+        agent.replan_after_round(tick, plan_end(tick.k, agent.K, agent.round_every), nees, age)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The registry
+# ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Mode:
+    """A stepping mode: its name, how far ahead its start is scheduled, and its two policies."""
+
+    name: str
+    start_lead_s: float
+    world: Callable[[Timing], WorldPolicy]
+    agent: Callable[[Timing], AgentPolicy]
+    help: str
+
+
+MODES: Final[dict[str, Mode]] = {
+    m.name: m
+    for m in (
+        Mode("lockstep", 0.0, LockstepWorld, LockstepAgent, "reproducible: waits for every herder (= sim)"),
+        Mode("realtime", 0.5, RealtimeWorld, RealtimeAgent, "wall clock: 100 Hz control, 10 Hz rounds"),
+    )
+}
+
+
+def get_mode(name: str) -> Mode:
+    """The mode called ``name``.
+
+    Raises
+    ------
+    ConfigError
+        If there is none (the message lists the known modes).
+    """
+    try:
+        return MODES[name]
+    except KeyError:
+        raise ConfigError(f"unknown mode {name!r}; known: {', '.join(MODES)}") from None

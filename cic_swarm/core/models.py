@@ -187,6 +187,11 @@ class RadialKernelModel(EvaderModel):
     ∂g_j/∂x_j = γ_j Σ_i P(d_ij). A subclass implements :meth:`kernel` (w and γ) and :meth:`slope` (α).
     """
 
+    def kernel_and_slope(self, r2: Array) -> tuple[Array, Array, Array]:
+        """w (N, m), γ (m, 2) and α (N, m) in one call (what :meth:`linearise` needs)."""
+        w, gain = self.kernel(r2)
+        return w, gain, self.slope(r2, w)
+
     @abstractmethod
     def kernel(self, r2: Array) -> tuple[Array, Array]:
         """w (N, m) from the squared distances r2 (N, m) [m²], and the row gain γ (m, 2) (e.g. θ_j κ_j)."""
@@ -205,28 +210,23 @@ class RadialKernelModel(EvaderModel):
     def linearise(self, x: Array, u: Array) -> tuple[Array, JacobianFn]:
         d = x - u[:, None]
         dd = d * d
-        r2 = dd[..., 0] + dd[..., 1]
-        w, gain = self.kernel(r2)
+        w, gain, alpha = self.kernel_and_slope(dd[..., 0] + dd[..., 1])
         g: Array = gain * _herder_sum(w, d)
 
         def jacobians(scale: Array | None) -> tuple[Array, Array]:
-            K = gain if scale is None else gain * scale  # row scale of every Jacobian row (j, a)
-            return _radial_jacobians(d, w, self.slope(r2, w), K)
+            # rows scaled by K = s ⊙ γ (m, 2);  −P_ij = α_ij d_ij d_ijᵀ − w_ij I   (N, m, 2, 2)
+            K = gain if scale is None else gain * scale
+            N, m = w.shape
+            negP = np.multiply(
+                (alpha[..., None] * d)[..., :, None], d[..., None, :], out=np.empty((N, m, 2, 2))
+            )
+            negP.reshape(N, m, 4)[..., ::3] -= w[..., None]  # the diagonal entries [0, 0], [1, 1] (a view)
+            # ∂g_j/∂u_i = −γ_j P(d_ij): rows (j, a), columns (i, b)
+            J_u = (negP.transpose(1, 2, 0, 3) * K[:, :, None, None]).reshape(2 * m, 2 * N)
+            J_xx: Array = J_u @ _minus_stacked_identities(N)  # −Σ_i ∂g_j/∂u_i = γ_j Σ_i P(d_ij)   (2m, 2)
+            return J_xx, J_u
 
         return g, jacobians
-
-
-def _radial_jacobians(d: Array, w: Array, alpha: Array, K: Array) -> tuple[Array, Array]:
-    """J_xx (2m, 2) and J_u (2m, 2N) of g_j = γ_j Σ_i w_ij d_ij with rows scaled by K = s ⊙ γ (m, 2).
-
-    −P_ij = α_ij d_ij d_ijᵀ − w_ij I (N, m, 2, 2); ∂g_j/∂u_i = −γ_j P(d_ij); ∂g_j/∂x_j = −Σ_i ∂g_j/∂u_i.
-    """
-    N, m = w.shape
-    negP = np.multiply((alpha[..., None] * d)[..., :, None], d[..., None, :], out=np.empty((N, m, 2, 2)))
-    negP.reshape(N, m, 4)[..., ::3] -= w[..., None]  # the diagonal entries [0, 0], [1, 1] (C order: a view)
-    J_u = (negP.transpose(1, 2, 0, 3) * K[:, :, None, None]).reshape(2 * m, 2 * N)  # rows (j, a), cols (i, b)
-    J_xx: Array = J_u @ _minus_stacked_identities(N)  # J_u times −[I₂; …; I₂]: −Σ_i ∂g_j/∂u_i   (2m, 2)
-    return J_xx, J_u
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -302,6 +302,10 @@ class InverseModel(RadialKernelModel):
         alpha: Array = 3.0 * w / r2  # α = 3/r⁵
         return alpha
 
+    def kernel_and_slope(self, r2: Array) -> tuple[Array, Array, Array]:
+        w: Array = r2**-1.5  # (the two methods above in one call: this runs every control step)
+        return w, self._theta2, 3.0 * w / r2
+
 
 @register_model
 class ExponentialModel(RadialKernelModel):
@@ -324,6 +328,7 @@ class ExponentialModel(RadialKernelModel):
 
     def _prepare(self) -> None:
         self._theta2 = np.repeat(self.theta[:, None], 2, axis=1)  # θ_j per coordinate (m, 2)
+        self._theta2_beta = self._theta2 * self.beta[:, None]  # θ_j β_j per coordinate
         self._sigma2 = self.sigma**2
         self._tau2 = self.tau**2
         self._two_over_sigma2 = 2.0 / self._sigma2
@@ -331,13 +336,16 @@ class ExponentialModel(RadialKernelModel):
     def kernel(self, r2: Array) -> tuple[Array, Array]:
         w: Array = np.exp(-r2 / self._sigma2)  # w = e^{−r²/σ²}
         near = r2.min(axis=0) < self._tau2  # min_i r_ij < τ_j
-        kappa = np.where(near, 1.0, self.beta)
-        gain: Array = self._theta2 * kappa[:, None]  # θ_j κ_j per coordinate
+        gain: Array = np.where(near[:, None], self._theta2, self._theta2_beta)  # θ_j κ_j per coordinate
         return w, gain
 
     def slope(self, r2: Array, w: Array) -> Array:
         alpha: Array = w * self._two_over_sigma2  # α = 2 e^{−r²/σ²}/σ²
         return alpha
+
+    def kernel_and_slope(self, r2: Array) -> tuple[Array, Array, Array]:
+        w, gain = self.kernel(r2)
+        return w, gain, w * self._two_over_sigma2
 
 
 class _RadialGroups(RadialKernelModel):
@@ -370,6 +378,13 @@ class _RadialGroups(RadialKernelModel):
         for model, j in self.parts:
             alpha[:, j] = model.slope(r2[:, j], w[:, j])
         return alpha
+
+    def kernel_and_slope(self, r2: Array) -> tuple[Array, Array, Array]:
+        w, alpha = np.empty_like(r2), np.empty_like(r2)
+        gain = np.empty((self.m, 2))
+        for model, j in self.parts:
+            w[:, j], gain[j], alpha[:, j] = model.kernel_and_slope(r2[:, j])
+        return w, gain, alpha
 
 
 def _compact(index: NDArray[np.intp]) -> Index:
@@ -539,11 +554,8 @@ def _cohesion_terms(coh: Cohesion, x: Array) -> tuple[Array, Array, Array, Array
     return e, rho2, phi, psi
 
 
-def _herder_velocity(model: HerdModel, x: Array, u: Array) -> Array:
+def _scattered_velocity(model: HerdModel, x: Array, u: Array) -> Array:
     """g (M, 2): every group's :meth:`EvaderModel.velocity`, scattered into evader order."""
-    single = model._single
-    if single is not None:
-        return single.velocity(x, u)
     g = np.empty_like(x)
     for m, j in zip(model.models, model._where, strict=True):
         g[j] = m.velocity(x[j], u)
@@ -561,7 +573,8 @@ def raw_velocity(model: HerdModel, x: Array, u: Array) -> Array:
     -------
     g : (M, 2) [m/s], spec §1 (each evader's model, plus cohesion, paper eq. 11).
     """
-    g = _herder_velocity(model, x, u)
+    single = model._single
+    g = single.velocity(x, u) if single is not None else _scattered_velocity(model, x, u)
     if model.cohesion is not None:
         e, _, phi, _ = _cohesion_terms(model.cohesion, x)
         g = g + model.cohesion.c * np.einsum("jk,jkc->jc", phi, e)
@@ -587,31 +600,22 @@ def evader_velocity(model: HerdModel, x: Array, u: Array) -> Array:
     return g
 
 
-def _linearise_groups(model: HerdModel, x: Array, u: Array) -> tuple[Array, list[JacobianFn]]:
-    """g (M, 2) of the herder terms and every group's Jacobian function (:meth:`EvaderModel.linearise`)."""
-    single = model._single
-    if single is not None:
-        g, jac = single.linearise(x, u)
-        return g, [jac]
+def _scattered_linearisation(model: HerdModel, x: Array, u: Array) -> tuple[Array, JacobianFn]:
+    """:meth:`EvaderModel.linearise` of the whole herd from its groups': g (M, 2) and the Jacobian function
+    returning the diagonal blocks (2M, 2) and J_u (2M, 2N) in evader order."""
     g = np.empty_like(x)
     jacs = []
     for m, j in zip(model.models, model._where, strict=True):
         g[j], jac = m.linearise(x[j], u)
         jacs.append(jac)
-    return g, jacs
 
+    def jacobians(scale: Array | None) -> tuple[Array, Array]:
+        diag_blocks, J_u = np.empty((2 * model.M, 2)), np.empty((2 * model.M, 2 * u.shape[0]))
+        for jac, j, rows in zip(jacs, model._where, model._rows, strict=True):
+            diag_blocks[rows], J_u[rows] = jac(None if scale is None else scale[j])
+        return diag_blocks, J_u
 
-def _herder_jacobians(
-    model: HerdModel, jacs: list[JacobianFn], D: Array | None, N: int
-) -> tuple[Array, Array]:
-    """Diagonal blocks D ∂g_j/∂x_j stacked (2M, 2) and D ∂g/∂u (2M, 2N) of the herder terms, in evader order."""
-    if model._single is not None:
-        return jacs[0](D)
-    M = model.M
-    diag_blocks, J_u = np.empty((2 * M, 2)), np.empty((2 * M, 2 * N))
-    for jac, j, rows in zip(jacs, model._where, model._rows, strict=True):
-        diag_blocks[rows], J_u[rows] = jac(None if D is None else D[j])
-    return diag_blocks, J_u
+    return g, jacobians
 
 
 def evader_jacobians(model: HerdModel, x: Array, u: Array) -> tuple[Array, Array, Array]:
@@ -631,8 +635,9 @@ def evader_jacobians(model: HerdModel, x: Array, u: Array) -> tuple[Array, Array
     J_x : (2M, 2M) ∂f/∂x.
     J_u : (2M, 2N) ∂f/∂u.
     """
-    M, N = x.shape[0], u.shape[0]
-    g, jacs = _linearise_groups(model, x, u)  # g_j = herder terms of evader j's model
+    M = x.shape[0]
+    single = model._single  # g_j = herder terms of evader j's model
+    g, jacobians = single.linearise(x, u) if single is not None else _scattered_linearisation(model, x, u)
     coh = model.cohesion
     if coh is not None:
         e, _, phi, psi = _cohesion_terms(coh, x)
@@ -644,7 +649,7 @@ def evader_jacobians(model: HerdModel, x: Array, u: Array) -> tuple[Array, Array
         D: Array | None = a * SATURATION_GAIN * (1.0 - t * t)  # (M, 2)
     else:
         f, D = g, None
-    diag_blocks, J_u = _herder_jacobians(model, jacs, D, N)
+    diag_blocks, J_u = jacobians(D)  # D_j ∂g_j/∂x_j stacked (2M, 2), D ∂g/∂u (2M, 2N)
     if coh is None:
         Jx = np.zeros((2 * M, 2 * M))
         Jx.reshape(-1)[_block_diagonal_index(M)] = diag_blocks.reshape(-1)

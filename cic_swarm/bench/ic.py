@@ -90,17 +90,19 @@ def run_ic_bench(
     include_sim: bool = True,
     console: Console | None = None,
 ) -> dict[str, Any]:
-    """Time IC steps (5×5 inverse, 50×5 with cohesion) and, optionally, whole ``sim`` runs."""
+    """Time IC steps (5×5 inverse and exponential, 50×5 with cohesion, the 3×3 heterogeneous herd) and,
+    optionally, whole ``sim`` runs."""
     console = console or Console()
     rng = np.random.default_rng(0)
     cases = []
-    for label, M, model in (
-        ("5×5 inverse", 5, HerdModel.uniform(5, "inverse", theta=1.0)),
-        ("5×5 exponential", 5, HerdModel.uniform(5, "exponential", theta=0.5)),
-        ("50×5 inverse + cohesion", 50, load_scenario("paper-massive-50x5").herd_model()),
+    for label, M, N, model in (
+        ("5×5 inverse", 5, 5, HerdModel.uniform(5, "inverse", theta=1.0)),
+        ("5×5 exponential", 5, 5, HerdModel.uniform(5, "exponential", theta=0.5)),
+        ("50×5 inverse + cohesion", 50, 5, load_scenario("paper-massive-50x5").herd_model()),
+        ("3×3 heterogeneous", 3, 3, load_scenario("paper-3x3-heterogeneous").herd_model()),
     ):
         x = rng.normal([3.0, 2.0], 1.0, size=(M, 2))
-        ang = 2 * np.pi * np.arange(5) / 5
+        ang = 2 * np.pi * np.arange(N) / N
         u = x.mean(axis=0) + 7.0 * np.c_[np.cos(ang), np.sin(ang)]
         x_ref = x + rng.normal(0, 0.5, size=x.shape)
         gains = ICGains()

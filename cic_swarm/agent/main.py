@@ -79,6 +79,7 @@ class PendingRound:
     own: InfoPair | None = None
     position: Array | None = None
     t_sent: float = 0.0
+    t_open: float = 0.0  # when the round's tick came
 
 
 Received = tuple[InfoPair, Array, float]  # a neighbour's pair, its reported position, its arrival time
@@ -117,6 +118,7 @@ class Agent:
         self.processed = 0
         self.planned_to = -1  # the last step the commands sent so far cover
         self.missed_rounds = 0
+        self._closed: PendingRound | None = None  # the round finish_round took last
         self._deadline = self.clock.now() + config.join_timeout_s
         self._last_tick = self.clock.now()
 
@@ -225,20 +227,15 @@ class Agent:
         return self.core.estimating and self.round_every > 0 and k % self.round_every == 0
 
     def horizon(self, k: int) -> int:
-        """How many steps this herder commands at step k: to the next round tick (or the end) when it
-        estimates (nothing new reaches it before then), else just step k; 0 at the last tick K."""
-        if k >= self.K:
-            return 0
-        if not self.core.estimating or self.round_every <= 0:
-            return 1
-        return min((k // self.round_every + 1) * self.round_every, self.K) - k
+        return horizon(k, self.K, self.round_every if self.core.estimating else 0)
 
     def open_round(self, tick: Tick, wait_s: float) -> None:
         """Open round k/R at tick k on the prior now; its own pair goes out once the measurement is in."""
         prior = self.core.snapshot()
         assert prior is not None
         r = tick.k // self.round_every
-        self.pending = PendingRound(r, tick, prior, wait_s, self.clock.now() + wait_s)
+        now = self.clock.now()
+        self.pending = PendingRound(r, tick, prior, wait_s, now + wait_s, t_open=now)
 
     def _pump_round(self) -> None:
         """Move the open round on: send the own pair (measurement in, or its wait over), then, with every
@@ -283,6 +280,7 @@ class Agent:
         p = self.pending
         assert p is not None and p.own is not None and p.position is not None
         self.pending = None
+        self._closed = p
         got = self.pairs.pop(p.r, {})
         for old in [q for q in self.pairs if q < p.r]:
             del self.pairs[old]
@@ -350,8 +348,12 @@ class Agent:
         steps = max(0, end - k + 1)
         rows, prior_next = self.core.plan(k, steps, tick.t, keep_at=min(k + self.round_every, self.K))
         self.core.restore(prior_next)
-        if len(rows) > 1:
-            self._publish_plan(k + 1, rows[1:])
+        # Rows for steps the world has closed meanwhile are of no use: send from the step before the one the
+        # herder's own clock says is open (the world and the herder count steps at the same rate).
+        elapsed = int((self.clock.now() - self._closed.t_open) / self.dt) if self._closed else 0
+        first = max(1, elapsed)
+        if len(rows) > first:
+            self._publish_plan(k + first, rows[first:])
             self.planned_to = max(self.planned_to, k + len(rows) - 1)
 
     def _publish_plan(self, k: int, rows: list[Array]) -> None:
@@ -391,6 +393,16 @@ class Agent:
             gossip_age_ms=age,
             host=self.host,
         )
+
+
+def horizon(k: int, K: int, round_every: int) -> int:
+    """How many steps a herder commands at step k: to the next round tick (or the end) when it estimates
+    (``round_every`` > 0: nothing new reaches it before then), else just step k; 0 at the last tick K."""
+    if k >= K:
+        return 0
+    if round_every <= 0:
+        return 1
+    return min((k // round_every + 1) * round_every, K) - k
 
 
 def subscribe(endpoint: Endpoint, i: int) -> None:
@@ -464,4 +476,4 @@ def run_agent(config: AgentConfig, bus: Bus, clock: Clock | None = None) -> int:
         return agent.processed
 
 
-__all__ = ["Agent", "AgentConfig", "PendingRound", "TeamCommand", "run_agent"]
+__all__ = ["Agent", "AgentConfig", "PendingRound", "TeamCommand", "horizon", "run_agent"]

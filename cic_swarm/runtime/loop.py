@@ -31,8 +31,10 @@ __all__ = ["DelayModel", "Process", "VirtualRun", "serve"]
 IDLE_WAIT_S = 1.0
 """Longest single wait of a process that has no deadline (it re-checks ``done`` at least this often)."""
 
-DelayModel: TypeAlias = Callable[[str, str, str], "float | None"]
-"""``delay(key, sender, receiver)`` → seconds until the sample is delivered, or ``None`` to drop it."""
+DelayModel: TypeAlias = Callable[[str, Any, str, str, float], "float | None"]
+"""``delay(key, payload, sender, receiver, now)`` → seconds until the sample is delivered, or ``None`` to
+drop it. ``payload`` is the message (object or bytes); ``sender``/``receiver`` are participant names
+(``world``, ``herder-<i>``); ``now`` is the virtual time of the publication."""
 
 
 class Process(Protocol):
@@ -106,7 +108,7 @@ class VirtualRun:
 
     def _deliver(self, sink: Sink[Any], item: Any, sender: str, receiver: str) -> None:
         assert self.delay is not None
-        d = self.delay(item[0], sender, receiver)
+        d = self.delay(item[0], item[1], sender, receiver, self.clock.now())
         if d is None:
             self.dropped += 1
             return

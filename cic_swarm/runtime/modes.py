@@ -16,6 +16,7 @@ when a round is over. The world and the agents expose their step logic (:class:`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final, Protocol
@@ -184,15 +185,20 @@ class LockstepAgent:
 # ---------------------------------------------------------------------------------------------------------
 # realtime
 # ---------------------------------------------------------------------------------------------------------
-def reach(round_every: int) -> int:
-    """How far past its round tick a realtime plan reaches — through the next round tick and half a round
-    beyond it, so a next round whose fusion comes up to half a round late still delays no command."""
-    return round_every + max(1, round_every // 2)
+def reach(round_every: int, wait_steps: int) -> int:
+    """How far past its round tick a realtime plan reaches: through the next round tick and past the latest
+    moment that round's re-plan can come — its fusion deadline (``wait_steps`` control steps after the tick)
+    plus two steps for the fusion and the delivery — so a next round fused at its deadline delays no command.
+
+    (Half a round, the first version's margin, is shorter than the 80 ms fusion wait: a round that waited
+    to its deadline cost every waiting herder two or three commands — found by the virtual-time test.)
+    """
+    return round_every + max(1, wait_steps + 2)
 
 
-def plan_end(k: int, K: int, round_every: int) -> int:
+def plan_end(k: int, K: int, round_every: int, wait_steps: int) -> int:
     """The last step a realtime plan made at round tick k commands (never the last tick K, which has none)."""
-    return min(k + reach(round_every), K - 1)
+    return min(k + reach(round_every, wait_steps), K - 1)
 
 
 class RealtimeWorld:
@@ -233,7 +239,9 @@ class RealtimeWorld:
         if k == world.K or world.is_round(k) or not world.covered(k):
             world.publish_tick()
         self._k = k + 1
-        self._deadline = due + world.dt if self._k <= world.K else now + max(world.dt, self.linger_s)
+        self._deadline = (
+            self._t_start + self._k * world.dt if self._k <= world.K else now + max(world.dt, self.linger_s)
+        )
 
 
 class RealtimeAgent:
@@ -243,13 +251,18 @@ class RealtimeAgent:
 
     def __init__(self, timing: Timing) -> None:
         self.wait_s = timing.realtime_round_wait_s
+        self.wait_steps = 0
+
+    def _end(self, agent: HerderSteps, k: int) -> int:
+        return plan_end(k, agent.K, agent.round_every, self.wait_steps)
 
     def begin(self, agent: HerderSteps) -> None:
+        self.wait_steps = math.ceil(self.wait_s / agent.dt - 1e-9)
         # Step 0's plan follows from the shared initial estimate alone: send it ahead of step 0 (the start is
         # scheduled a little ahead), so the first round — the slowest, every herder starts it cold — delays
         # no command.
         if agent.estimating() and agent.K > 0:
-            agent.plan_ahead_of_start(plan_end(0, agent.K, agent.round_every) + 1)
+            agent.plan_ahead_of_start(self._end(agent, 0) + 1)
 
     def on_tick(self, agent: HerderSteps, tick: Tick) -> None:
         k = tick.k
@@ -261,11 +274,11 @@ class RealtimeAgent:
             agent.command_first(tick)
         agent.open_round(tick, self.wait_s)
         if first and agent.horizon(k) > 1:  # and a plan from the prior, until the round's own plan comes
-            agent.plan_from_prior(tick, plan_end(k, agent.K, agent.round_every))
+            agent.plan_from_prior(tick, self._end(agent, k))
 
     def on_round_ready(self, agent: HerderSteps, tick: Tick) -> None:
         _r, nees, age = agent.finish_round()
-        agent.replan_after_round(tick, plan_end(tick.k, agent.K, agent.round_every), nees, age)
+        agent.replan_after_round(tick, self._end(agent, tick.k), nees, age)
 
 
 # ---------------------------------------------------------------------------------------------------------

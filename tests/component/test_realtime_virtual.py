@@ -1,0 +1,140 @@
+"""The realtime protocol on virtual time: the world and five agents on a virtual clock over an in-memory network
+with a modelled latency — deterministic, whatever the machine's load.
+
+What realtime promises (runtime/modes.py): the world steps every dt whatever has arrived; a herder's plan
+reaches past the next round tick, so gossip never delays a command; a round is fused on its own prior with
+the pairs in by its deadline, and a pair that comes later is left out of that round (and counted).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from cic_swarm.scenario import Scenario, loads_scenario
+from cic_swarm.sim import VirtualSwarm, build_swarm
+from cic_swarm.transport.messages import Command, Info
+from tests.component.test_lockstep_memory import short
+
+LATENCY_S = 0.002
+LATE_ROUND = 7
+LATE_HERDER = 2
+
+
+def scenario() -> Scenario:
+    return loads_scenario(short("paper-cic-5x5-inverse", 2.0), "paper-cic-5x5-inverse")
+
+
+def latency(late: bool) -> Any:
+    """2 ms for every sample; with ``late``, herder 2's pair of round 7 takes 150 ms (the realtime round
+    waits 80 ms after the own pair) — to everybody but itself."""
+
+    def delay(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
+        if (
+            late
+            and isinstance(payload, Info)
+            and payload.herder == LATE_HERDER
+            and payload.round == LATE_ROUND
+        ):
+            return 0.150
+        return LATENCY_S
+
+    return delay
+
+
+class Watch:
+    """What herder 0 fused in every round, and every command the world received from it."""
+
+    def __init__(self, swarm: VirtualSwarm) -> None:
+        self.fused: dict[int, list[int]] = {}
+        self.commands: list[Command] = []
+        core = swarm.agents[0].core
+        agent = swarm.agents[0]
+        fuse = core.fuse
+
+        def watched_fuse(prior: Any, pairs: Any, positions: Any) -> Any:
+            assert agent.pending is None  # finish_round took the round
+            self.fused[len(self.fused)] = sorted(pairs)
+            return fuse(prior, pairs, positions)
+
+        core.fuse = watched_fuse  # type: ignore[method-assign]
+        world = swarm.world
+        on_command = world._on_command
+
+        def watched_command(c: Command) -> None:
+            if c.herder == 0:
+                self.commands.append(c)
+            on_command(c)
+
+        world._on_command = watched_command  # type: ignore[method-assign]
+
+
+def run(late: bool, objects: bool = True) -> tuple[dict[str, Any], Watch, VirtualSwarm]:
+    swarm = build_swarm(scenario(), mode="realtime", delay=latency(late), objects=objects)
+    watch = Watch(swarm)
+    return swarm.run(), watch, swarm
+
+
+def command_rows(commands: list[Command]) -> dict[int, np.ndarray]:
+    """Step → the last command row the world received for it (later commands override earlier ones)."""
+    rows: dict[int, np.ndarray] = {}
+    for c in commands:
+        rows[c.k] = np.asarray(c.udot)
+        for j, row in enumerate(c.plan, start=c.k + 1):
+            rows[j] = np.asarray(row)
+    return rows
+
+
+def test_realtime_on_virtual_time_is_deterministic_and_clean() -> None:
+    a, _, swarm = run(late=False)
+    b, _, _ = run(late=False)
+    assert a["mode"] == "realtime"
+    assert a["sim_time_s"] == pytest.approx(2.0)
+    # a 2 ms network and no compute time: every command is in before its step, every round complete
+    assert a["runtime"]["missed_commands"] == 0
+    assert a["runtime"]["late_commands"] == 0
+    assert a["runtime"]["missed_rounds"] == 0
+    assert a["runtime"]["tick_lateness_ms_p99"] == pytest.approx(0.0, abs=1e-6)
+    assert a["estimation"]["rounds_recorded_fraction"] == 1.0
+    assert a["comm"]["rejected"] == 0
+    # the commands of a round tick come from plans: the world publishes a tick only at round ticks
+    assert a["comm"]["messages"] < 0.5 * 200 * (1 + 5)
+    for key in ("final_error_m", "estimation", "fusion", "comm", "min_herder_evader_distance_m"):
+        if key == "fusion":
+            continue  # solve times are measured on the real clock
+        assert a[key] == b[key], key
+    assert swarm.clock.now() == pytest.approx(0.5 + 2.0 + 0.25, abs=0.02)  # lead + run + linger, virtual
+
+
+def test_encoded_messages_give_the_same_realtime_run() -> None:
+    a, _, _ = run(late=False, objects=True)
+    b, _, _ = run(late=False, objects=False)  # every message encoded and decoded, as over Zenoh
+    assert a["final_error_m"] == b["final_error_m"]
+    assert a["estimation"] == b["estimation"]
+    assert a["comm"]["messages"] == b["comm"]["messages"]
+
+
+def test_a_pair_past_the_fusion_deadline_is_left_out_of_its_round_and_no_command_waits() -> None:
+    clean, w_clean, _ = run(late=False)
+    late, w_late, swarm = run(late=True)
+    # herder 0 fused round 7 without herder 2, every other round as in the clean run
+    assert LATE_HERDER in w_clean.fused[LATE_ROUND]
+    assert w_late.fused[LATE_ROUND] == [j for j in w_clean.fused[LATE_ROUND] if j != LATE_HERDER]
+    assert {r: v for r, v in w_late.fused.items() if r != LATE_ROUND} == {
+        r: v for r, v in w_clean.fused.items() if r != LATE_ROUND
+    }
+    # each of the four others missed one round (herder 2's own round was complete); nobody missed a command
+    assert late["runtime"]["missed_rounds"] == 4
+    assert swarm.agents[0].missed_rounds == 1 and swarm.agents[LATE_HERDER].missed_rounds == 0
+    assert late["runtime"]["missed_commands"] == 0 and late["runtime"]["late_commands"] == 0
+    # what herder 0 commanded: identical up to round 7's tick (its plans came from the same estimates), and
+    # different after it (its posterior of round 7 lacks herder 2's prior)
+    k_late = LATE_ROUND * 10
+    rows_clean, rows_late = command_rows(w_clean.commands), command_rows(w_late.commands)
+    for k in range(k_late + 1):
+        np.testing.assert_array_equal(rows_late[k], rows_clean[k], err_msg=f"step {k}")
+    assert any(not np.array_equal(rows_late[k], rows_clean[k]) for k in range(k_late + 1, k_late + 16))
+    # the run still herds (one degraded round is not a failure) and the late pair was not used later
+    assert late["estimation"]["rmse_evaders_m"] < 0.5

@@ -339,17 +339,17 @@ def router(
     zenoh_config: ZenohConfOpt = None,
 ) -> None:
     """A Zenoh router session: the rendezvous for peers on other machines (runs until SIGINT/SIGTERM)."""
-    import time as _time
-
+    from cic_swarm.runtime.clock import WallClock
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
         _graceful_sigterm()
+        clock = WallClock()
         with ZenohBus(_bus_config("router", listen, connect, zenoh_config, False)):
             err_console.print(f"router listening on {', '.join(listen)}")
             try:
                 while True:
-                    _time.sleep(0.5)
+                    clock.sleep_until(clock.now() + 0.5)
             except KeyboardInterrupt:
                 return 0
 

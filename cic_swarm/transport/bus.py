@@ -131,6 +131,12 @@ def validate_key_expr(expr: str, *, wildcards: bool = True) -> str:
 
 
 @functools.lru_cache(maxsize=4096)
+def _concrete(key: str) -> str:
+    """:func:`validate_key_expr` of a concrete key, remembered (a process publishes on a few keys, often)."""
+    return validate_key_expr(key, wildcards=False)
+
+
+@functools.lru_cache(maxsize=4096)
 def key_intersects(a: str, b: str) -> bool:
     """Whether two (canonical) key expressions share at least one concrete key, as Zenoh defines it."""
     return _intersects(tuple(a.split("/")), tuple(b.split("/")))
@@ -732,7 +738,7 @@ class InMemoryBus:
 
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
         self._check_open()
-        validate_key_expr(key, wildcards=False)
+        _concrete(key)
         if isinstance(payload, bytes | bytearray | memoryview):
             self._network._publish(key, bytes(payload), self)
         elif self._network.objects:

@@ -52,6 +52,17 @@ def validate_run(run: object) -> str:
     return run
 
 
+def any_run(tail: str) -> str:
+    """``cic/@v1/*/<tail>``: a key expression over every run (monitors), e.g. ``any_run("alive/**")``."""
+    return f"{PREFIX}/*/{tail}"
+
+
+def run_of(key: str) -> str | None:
+    """The run id of a key under ``cic/@v1/``, or None for any other key."""
+    parts = key.split("/")
+    return parts[2] if len(parts) > 2 and f"{parts[0]}/{parts[1]}" == PREFIX else None
+
+
 def _check_herder(i: object) -> int:
     if isinstance(i, bool) or not isinstance(i, int):
         raise ConfigError(f"herder index must be an int, got {type(i).__name__}")

@@ -365,7 +365,7 @@ def test_single_herder_round_update_equals_the_centralized_ekf(cic: Scenario, he
     xi_ref, P_ref = _centralized_ekf(prior.xi, prior.P, H, z.reshape(-1), scenario.estimation.R)
     np.testing.assert_allclose(core.est.xi, xi_ref, rtol=0, atol=1e-10)
     np.testing.assert_allclose(core.est.P, P_ref, rtol=0, atol=1e-10)
-    assert core.stats.neighbours == [1]
+    assert [r.neighbours for r in core.fusion] == [1]
 
 
 def test_round_update_ignores_herders_outside_the_communication_radius(cic: Scenario) -> None:
@@ -390,4 +390,4 @@ def test_round_update_ignores_herders_outside_the_communication_radius(cic: Scen
     xi_ref, P_ref = _centralized_ekf(prior.xi, prior.P, H, z.reshape(-1), scenario.estimation.R)
     np.testing.assert_allclose(core.est.xi, xi_ref, rtol=0, atol=1e-10)
     np.testing.assert_allclose(core.est.P, P_ref, rtol=0, atol=1e-10)
-    assert core.stats.neighbours == [1]
+    assert [r.neighbours for r in core.fusion] == [1]

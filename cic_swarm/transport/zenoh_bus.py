@@ -66,6 +66,10 @@ _PROTOCOLS: Final = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "seri
 MIN_LEASE_S: Final = 0.5
 MAX_LEASE_S: Final = 600.0
 _POLL_S: Final = 0.002
+_QUERY_BACKLOG: Final = 256
+"""Queries waiting for their reply, per queryable (more: the oldest is dropped; its querier times out)."""
+_QUERY_POLL_S: Final = 0.5
+_QUERY_JOIN_S: Final = 2.0
 DEFAULT_LISTEN: Final[tuple[str, ...]] = ("tcp/127.0.0.1:0",)
 
 
@@ -379,32 +383,52 @@ class ZenohBus:
         return undeclare
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Queryable:
+        """Answer queries on ``key`` with ``handler``: the Zenoh callback only enqueues the query; a thread of
+        this bus (not Zenoh's) runs the handler and replies, so no reply ever blocks the session."""
         self._check_open()
         validate_key_expr(key, wildcards=False)
+        inbox: Inbox[zenoh.Query] = Inbox(_QUERY_BACKLOG, self._clock)
 
         def on_query(query: zenoh.Query) -> None:
+            inbox.put(query)
+
+        callback = zenoh.handlers.Callback(self._guard(on_query), inbox.close, indirect=False)
+        try:
+            q = self._session.declare_queryable(key, callback)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot declare a queryable on {key!r}: {exc}") from None
+        worker = threading.Thread(
+            target=self._answer, args=(key, handler, inbox), name=f"queryable {key}", daemon=True
+        )
+        worker.start()
+        undeclare = self._undeclarer(q)
+
+        def close() -> None:
+            undeclare()
+            inbox.close()
+            worker.join(_QUERY_JOIN_S)
+
+        handle = Queryable(key, close)
+        self._track(handle)
+        return handle
+
+    @staticmethod
+    def _answer(key: str, handler: QueryHandler, inbox: Inbox[zenoh.Query]) -> None:
+        """Reply to every query of one queryable until it is closed (the queryable's own thread)."""
+        while not (inbox.closed and len(inbox) == 0):
+            query = inbox.recv(_QUERY_POLL_S)
+            if query is None:
+                continue
             try:
-                reply = handler(str(query.key_expr))
-                query.reply(key, bytes(reply))
-            except Exception as exc:
+                query.reply(key, bytes(handler(str(query.key_expr))))
+            except Exception as exc:  # the replier's failure becomes an error reply, as Zenoh does
                 _log.exception("queryable handler for %r failed", key)
                 try:
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
                 except zenoh.ZError:
                     pass
             finally:
-                cast(
-                    Any, query
-                ).drop()  # finalize now: the querier waits for every matched queryable to drop it
-
-        callback = zenoh.handlers.Callback(self._guard(on_query), indirect=False)
-        try:
-            q = self._session.declare_queryable(key, callback)
-        except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare a queryable on {key!r}: {exc}") from None
-        handle = Queryable(key, self._undeclarer(q))
-        self._track(handle)
-        return handle
+                cast(Any, query).drop()  # finalize now: the querier waits for every matched queryable to drop it
 
     def get(self, key: str, timeout_s: float) -> bytes | None:
         self._check_open()

@@ -348,83 +348,127 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         if not 0 <= c <= duration:
             raise top.err(f"checkpoints_s[{i}]", f"must lie in [0, duration_s={duration}], got {c}")
     rng = np.random.default_rng(seed)
-
-    ct = top.table("control")
-    control = ControlSpec()
-    if ct is not None:
-        control = ControlSpec(
-            F1=ct.number("F1", 0.25, positive=True),
-            F2=ct.number("F2", 50.0, positive=True),
-            damping=ct.number("damping", 1e-3, nonneg=True),
-            saturation=ct.boolean("saturation", True),
-            feedforward=ct.boolean("feedforward", False),
-        )
-        ct.done()
-
-    est = None
-    et = top.table("estimation")
-    if et is not None:
-        est = EstimationSpec(
-            comm_period_s=et.number("comm_period_s", 0.1, positive=True),
-            Q=et.number("Q", 0.02, positive=True),
-            R=et.number("R", 0.07, positive=True),
-            sensing_radius_m=et.number("sensing_radius_m", 6.5, positive=True),
-            comm_radius_m=et.number("comm_radius_m", 6.5, positive=True),
-            fusion=et.string("fusion", "trace_cov", choices=FUSION_OBJECTIVES),
-            solver=et.string("solver", "fast", choices=FUSION_SOLVERS),
-            init_std_m=et.number("init_std_m", 3.0, nonneg=True),
-            linearisation=et.string("linearisation", "known_input", choices=LINEARISATIONS),
-        )
-        et.done()
-        ratio = est.comm_period_s / dt
-        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise et.err("comm_period_s", f"must be a whole multiple of dt_s={dt}, got {est.comm_period_s}")
-
-    herd = HerdSpec()
-    cohesion = None
-    evaders = [_evader(r) for r in top.tables("evaders")]
-    ht = top.table("herd")
-    if ht is not None:
-        control_kind = ht.string("control", "individual", choices=HERD_CONTROLS)
-        goal = ht.point("goal", None)
-        split = ht.number("split_at_s", None, positive=True)
-        sub = ht.raw("subgoals", None)
-        subgoals = None
-        if sub is not None:
-            if not isinstance(sub, list) or len(sub) != 2:
-                raise ht.err("subgoals", "expected two points [[x, y], [x, y]]")
-            subgoals = (
-                _point(sub[0], lambda m: ht.err("subgoals[0]", m)),
-                _point(sub[1], lambda m: ht.err("subgoals[1]", m)),
-            )
-        if control_kind != "individual" and goal is None:
-            raise ht.err("goal", f"required when control = {control_kind!r}")
-        if (split is None) != (subgoals is None):
-            raise ht.err("split_at_s" if split is None else "subgoals", "split_at_s and subgoals go together")
-        herd = HerdSpec(control_kind, ht.number("theta", 1.2, positive=True), goal, split, subgoals)
-        cloud = ht.table("cloud")
-        if cloud is not None:
-            if evaders:
-                raise cloud.err("count", "give either [[evaders]] or [herd.cloud], not both")
-            count = cloud.integer("count")
-            if count < 1:
-                raise cloud.err("count", f"must be ≥ 1, got {count}")
-            mean = np.array(cloud.point("mean"))
-            std = cloud.number("std_m", 1.0, positive=True)
-            cloud_model = cloud.string("model", "inverse", choices=tuple(MODELS))
-            keys = ["model", *(p.name for p in model_class(cloud_model).params)]
-            proto = {k: cloud.data[k] for k in keys if k in cloud.data}
-            cloud.used.update(proto)
-            pts = rng.normal(mean, std, size=(count, 2))
-            evaders = [
-                _evader(_Reader({**proto, "position": [float(a), float(b)]}, "herd.cloud", source))
-                for a, b in pts
-            ]
-            cloud.done(_model_hint(cloud_model))
-        ht.done()
+    control = _control(top)
+    est = _estimation(top, dt)
+    herd, evaders = _herd(top, [_evader(r) for r in top.tables("evaders")], rng)
     if not evaders:
         raise top.err("evaders", "at least one evader is required ([[evaders]] or [herd.cloud])")
+    herders = _herders(top, evaders)
+    cohesion = _cohesion(top)
+    top.done()
+    s = Scenario(
+        name=name,
+        seed=seed,
+        duration_s=duration,
+        dt_s=dt,
+        v_max=v_max,
+        tolerance_m=tol,
+        control=control,
+        evaders=tuple(evaders),
+        herders=tuple(herders),
+        estimation=est,
+        herd=herd,
+        cohesion=cohesion,
+        checkpoints_s=checkpoints,
+        source=source,
+    )
+    _validate_scenario(s)
+    return s
 
+
+def _control(top: _Reader) -> ControlSpec:
+    """The ``[control]`` table (defaults when absent)."""
+    ct = top.table("control")
+    if ct is None:
+        return ControlSpec()
+    control = ControlSpec(
+        F1=ct.number("F1", 0.25, positive=True),
+        F2=ct.number("F2", 50.0, positive=True),
+        damping=ct.number("damping", 1e-3, nonneg=True),
+        saturation=ct.boolean("saturation", True),
+        feedforward=ct.boolean("feedforward", False),
+    )
+    ct.done()
+    return control
+
+
+def _estimation(top: _Reader, dt: float) -> EstimationSpec | None:
+    """The ``[estimation]`` table, or None (perfect information)."""
+    et = top.table("estimation")
+    if et is None:
+        return None
+    est = EstimationSpec(
+        comm_period_s=et.number("comm_period_s", 0.1, positive=True),
+        Q=et.number("Q", 0.02, positive=True),
+        R=et.number("R", 0.07, positive=True),
+        sensing_radius_m=et.number("sensing_radius_m", 6.5, positive=True),
+        comm_radius_m=et.number("comm_radius_m", 6.5, positive=True),
+        fusion=et.string("fusion", "trace_cov", choices=FUSION_OBJECTIVES),
+        solver=et.string("solver", "fast", choices=FUSION_SOLVERS),
+        init_std_m=et.number("init_std_m", 3.0, nonneg=True),
+        linearisation=et.string("linearisation", "known_input", choices=LINEARISATIONS),
+    )
+    et.done()
+    ratio = est.comm_period_s / dt
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise et.err("comm_period_s", f"must be a whole multiple of dt_s={dt}, got {est.comm_period_s}")
+    return est
+
+
+def _herd(
+    top: _Reader, evaders: list[EvaderSpec], rng: np.random.Generator
+) -> tuple[HerdSpec, list[EvaderSpec]]:
+    """The ``[herd]`` table and the evaders: the ``[[evaders]]`` given, or those of ``[herd.cloud]``."""
+    ht = top.table("herd")
+    if ht is None:
+        return HerdSpec(), evaders
+    control_kind = ht.string("control", "individual", choices=HERD_CONTROLS)
+    goal = ht.point("goal", None)
+    split = ht.number("split_at_s", None, positive=True)
+    sub = ht.raw("subgoals", None)
+    subgoals = None
+    if sub is not None:
+        if not isinstance(sub, list) or len(sub) != 2:
+            raise ht.err("subgoals", "expected two points [[x, y], [x, y]]")
+        subgoals = (
+            _point(sub[0], lambda m: ht.err("subgoals[0]", m)),
+            _point(sub[1], lambda m: ht.err("subgoals[1]", m)),
+        )
+    if control_kind != "individual" and goal is None:
+        raise ht.err("goal", f"required when control = {control_kind!r}")
+    if (split is None) != (subgoals is None):
+        raise ht.err("split_at_s" if split is None else "subgoals", "split_at_s and subgoals go together")
+    herd = HerdSpec(control_kind, ht.number("theta", 1.2, positive=True), goal, split, subgoals)
+    cloud = ht.table("cloud")
+    if cloud is not None:
+        if evaders:
+            raise cloud.err("count", "give either [[evaders]] or [herd.cloud], not both")
+        evaders = _cloud(cloud, rng)
+    ht.done()
+    return herd, evaders
+
+
+def _cloud(cloud: _Reader, rng: np.random.Generator) -> list[EvaderSpec]:
+    """``[herd.cloud]``: ``count`` evaders ~ N(mean, std² I) of one model (its keys as an evader's)."""
+    count = cloud.integer("count")
+    if count < 1:
+        raise cloud.err("count", f"must be ≥ 1, got {count}")
+    mean = np.array(cloud.point("mean"))
+    std = cloud.number("std_m", 1.0, positive=True)
+    cloud_model = cloud.string("model", "inverse", choices=tuple(MODELS))
+    keys = ["model", *(p.name for p in model_class(cloud_model).params)]
+    proto = {k: cloud.data[k] for k in keys if k in cloud.data}
+    cloud.used.update(proto)
+    pts = rng.normal(mean, std, size=(count, 2))
+    evaders = [
+        _evader(_Reader({**proto, "position": [float(a), float(b)]}, "herd.cloud", cloud.src)) for a, b in pts
+    ]
+    cloud.done(_model_hint(cloud_model))
+    return evaders
+
+
+def _herders(top: _Reader, evaders: list[EvaderSpec]) -> list[tuple[float, float]]:
+    """``[[herders]]`` or ``[herder_ring]`` (around the evaders' centroid unless ``center`` is given)."""
     herders: list[tuple[float, float]] = []
     for h in top.tables("herders"):
         herders.append(h.point("position"))
@@ -449,34 +493,21 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         ]
     if not herders:
         raise top.err("herders", "at least one herder is required ([[herders]] or [herder_ring])")
+    return herders
 
+
+def _cohesion(top: _Reader) -> Cohesion | None:
+    """The ``[cohesion]`` table (paper eq. 11), or None."""
     co = top.table("cohesion")
-    if co is not None:
-        cohesion = Cohesion(
-            c=co.number("c", nonneg=True),
-            c_r=co.number("c_r", 1.0, nonneg=True),
-            c_a=co.number("c_a", 1.0, nonneg=True),
-        )
-        co.done()
-    top.done()
-    s = Scenario(
-        name=name,
-        seed=seed,
-        duration_s=duration,
-        dt_s=dt,
-        v_max=v_max,
-        tolerance_m=tol,
-        control=control,
-        evaders=tuple(evaders),
-        herders=tuple(herders),
-        estimation=est,
-        herd=herd,
-        cohesion=cohesion,
-        checkpoints_s=checkpoints,
-        source=source,
+    if co is None:
+        return None
+    cohesion = Cohesion(
+        c=co.number("c", nonneg=True),
+        c_r=co.number("c_r", 1.0, nonneg=True),
+        c_a=co.number("c_a", 1.0, nonneg=True),
     )
-    _validate_scenario(s)
-    return s
+    co.done()
+    return cohesion
 
 
 def _validate_scenario(s: Scenario) -> None:

@@ -120,6 +120,12 @@ def run_ic_bench(
                 "udot_diff": float(np.abs(ua - uf).max()),
             }
         )
+    console.print(_ic_table(cases))
+    sims = _sim_runs(clock, console) if include_sim else []
+    return {"ic_step": cases, "sim": sims}
+
+
+def _ic_table(cases: list[dict[str, Any]]) -> Table:
     table = Table(title="One IC step: analytic Jacobians vs central differences (same run)")
     for c in ("case", "analytic [µs]", "finite diff. [µs]", "speed-up", "max |Δu̇| [m/s]"):
         table.add_column(c, justify="right")
@@ -131,29 +137,32 @@ def run_ic_bench(
             f"{case['speedup']:.1f}×",
             f"{case['udot_diff']:.1e}",
         )
-    console.print(table)
+    return table
+
+
+def _sim_runs(clock: Callable[[], float], console: Console) -> list[dict[str, Any]]:
+    """Whole ``sim`` runs of :data:`SIM_SCENARIOS`: their real-time factors, printed as a table."""
+    st = Table(title="cic-swarm sim: real-time factor (perfect information)")
+    for c in ("scenario", "sim time [s]", "wall [s]", "real-time factor", "success"):
+        st.add_column(c, justify="right")
     sims = []
-    if include_sim:
-        st = Table(title="cic-swarm sim: real-time factor (perfect information)")
-        for c in ("scenario", "sim time [s]", "wall [s]", "real-time factor", "success"):
-            st.add_column(c, justify="right")
-        for name in SIM_SCENARIOS:
-            r = run_sim(load_scenario(name), clock=clock).summary
-            sims.append(
-                {
-                    "scenario": name,
-                    "sim_time_s": r["sim_time_s"],
-                    "wall_time_s": r["wall_time_s"],
-                    "real_time_factor": r["real_time_factor"],
-                    "success": r["success"],
-                }
-            )
-            st.add_row(
-                name,
-                f"{r['sim_time_s']:g}",
-                f"{r['wall_time_s']:.2f}",
-                f"{r['real_time_factor']:.0f}×",
-                "yes" if r["success"] else "no",
-            )
-        console.print(st)
-    return {"ic_step": cases, "sim": sims}
+    for name in SIM_SCENARIOS:
+        r = run_sim(load_scenario(name), clock=clock).summary
+        sims.append(
+            {
+                "scenario": name,
+                "sim_time_s": r["sim_time_s"],
+                "wall_time_s": r["wall_time_s"],
+                "real_time_factor": r["real_time_factor"],
+                "success": r["success"],
+            }
+        )
+        st.add_row(
+            name,
+            f"{r['sim_time_s']:g}",
+            f"{r['wall_time_s']:.2f}",
+            f"{r['real_time_factor']:.0f}×",
+            "yes" if r["success"] else "no",
+        )
+    console.print(st)
+    return sims

@@ -175,8 +175,8 @@ class EvaderModel(ABC):
             ``J_xx`` (2m, 2): the diagonal blocks s_j ⊙ ∂g_j/∂x_j stacked vertically (block j = rows 2j, 2j+1),
             and ``J_u`` (2m, 2N): s_j ⊙ ∂g_j/∂u_i, rows (j, a), columns (i, b).
             (g_j does not depend on x_k, k ≠ j.) The herd passes s = D_j, the derivative of the saturation,
-            so the chain rule ∂f_j = D_j ∂g_j costs no extra pass over J_u; s is applied as one product with
-            the row gain where a model has one, which keeps the numbers of the fused formulation.
+            so the chain rule ∂f_j = D_j ∂g_j costs no extra pass over J_u (a model with a row gain γ_j
+            multiplies s ⊙ γ_j once, then the kernel by it).
         """
 
 
@@ -188,7 +188,7 @@ class RadialKernelModel(EvaderModel):
     """
 
     def kernel_and_slope(self, r2: Array) -> tuple[Array, Array, Array]:
-        """w (N, m), γ (m, 2) and α (N, m) in one call (what :meth:`linearise` needs)."""
+        """w (N, m), γ (m, 2) and α (N, m) in one call (what :meth:`linearise` needs; override to share work)."""
         w, gain = self.kernel(r2)
         return w, gain, self.slope(r2, w)
 
@@ -243,16 +243,20 @@ def register_model(cls: type[_Model]) -> type[_Model]:
     Raises
     ------
     ConfigError
-        If the name is taken by another class, or a parameter is declared twice or takes a reserved key
-        (``model``, ``position``, ``target``, ``reference``).
+        If the name is taken by another class, or a parameter is declared twice, is not an identifier, takes a
+        reserved key (``model``, ``position``, ``target``, ``reference``) or an attribute of the class.
     """
     name = getattr(cls, "name", None)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{cls.__name__}: an evader model needs a non-empty class attribute 'name'")
     names = [p.name for p in cls.params]
-    clash = sorted(set(names) & RESERVED_KEYS) or sorted({n for n in names if names.count(n) > 1})
-    if clash:
-        raise ConfigError(f"evader model {name!r}: parameter {clash[0]!r} is reserved or declared twice")
+    bad = [n for n in names if names.count(n) > 1 or n in RESERVED_KEYS or n == "m" or hasattr(cls, n)]
+    bad += [n for n in names if not n.isidentifier()]
+    if bad:
+        raise ConfigError(
+            f"evader model {name!r}: parameter {bad[0]!r} is not allowed"
+            " (a reserved key or an attribute of the class, declared twice, or not an identifier)"
+        )
     old = EVADER_MODELS.get(name)
     if old is not None and old is not cls:
         raise ConfigError(
@@ -316,7 +320,7 @@ class ExponentialModel(RadialKernelModel):
 
     name = "exponential"
     params = (
-        Param("theta", 0.5, doc="gain θ [m/s per m]"),
+        Param("theta", 0.5, doc="gain θ [1/s]"),
         Param("beta", 0.5, doc="gain factor κ = β while every herder is farther than τ [-]"),
         Param("tau", 1.0, doc="distance τ below which κ = 1 [m]"),
         Param("sigma", 2.0, doc="kernel width σ [m]"),
@@ -444,7 +448,7 @@ class HerdModel:
             bounds = np.cumsum([0, *sizes]).tolist()
             members = tuple(np.arange(a, b) for a, b in itertools.pairwise(bounds))
         else:
-            members = tuple(np.asarray(i, dtype=np.intp).reshape(-1) for i in self.members)
+            members = tuple(np.array(i, dtype=np.intp).reshape(-1) for i in self.members)  # own copies
             if [len(i) for i in members] != sizes:
                 raise ConfigError(
                     f"HerdModel.members has sizes {[len(i) for i in members]}, expected {sizes}"
@@ -458,7 +462,7 @@ class HerdModel:
         rows = tuple(_compact((2 * i[:, None] + np.arange(2)).reshape(-1)) for i in members)
         radial = [m for m in self.models if isinstance(m, RadialKernelModel)]
         single: EvaderModel | None = None
-        if len(members) == 1 and where[0] == slice(0, M):
+        if len(members) == 1 and isinstance(where[0], slice):  # one group, in evader order
             single = self.models[0]
         elif len(radial) == len(self.models):
             single = _RadialGroups(list(zip(radial, where, strict=True)), M)

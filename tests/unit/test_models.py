@@ -258,6 +258,19 @@ def test_the_three_evaluation_paths_agree(saturation: bool) -> None:
     assert rel_err(Jx, Jx_fd) < 1e-6 and rel_err(Ju, Ju_fd) < 1e-6
 
 
+def test_one_group_in_another_order() -> None:
+    """A single group whose members are permuted: evader j of the herd is evader members⁻¹(j) of the model."""
+    theta = np.array([1.0, 2.0, 3.0])
+    order = np.array([2, 0, 1])
+    x, u = spread_states(3, 2, np.random.default_rng(4))
+    for cls in (InverseModel, _Unfused):
+        permuted = HerdModel((cls(3, theta=theta),), (order,), saturation=False)
+        plain = HerdModel((InverseModel(3, theta=theta[np.argsort(order)]),), saturation=False)
+        for r1, r2 in zip(evader_jacobians(permuted, x, u), evader_jacobians(plain, x, u), strict=True):
+            np.testing.assert_allclose(r1, r2, rtol=1e-15, atol=1e-300)
+    assert order.flags.writeable  # the caller's array is not frozen
+
+
 def test_take_repeats_evaders_in_order() -> None:
     herd_ = HerdModel.from_evaders(
         [
@@ -387,8 +400,12 @@ def test_register_use_and_unregister_a_model() -> None:
 def test_register_rejects_bad_declarations() -> None:
     with pytest.raises(ConfigError, match="non-empty class attribute 'name'"):
         register_model(type("Nameless", (_Null,), {"name": ""}))
-    with pytest.raises(ConfigError, match="parameter 'position' is reserved"):
+    with pytest.raises(ConfigError, match="parameter 'position' is not allowed"):
         register_model(type("Pos", (_Null,), {"name": "pos-test", "params": (Param("position", 1.0),)}))
-    with pytest.raises(ConfigError, match="parameter 'k' is reserved or declared twice"):
+    with pytest.raises(ConfigError, match="parameter 'k' is not allowed"):
         register_model(type("Twice", (_Null,), {"name": "twice-test", "params": (Param("k", 1.0),) * 2}))
-    assert not {"pos-test", "twice-test", ""} & set(EVADER_MODELS)
+    with pytest.raises(ConfigError, match="parameter 'velocity' is not allowed"):
+        register_model(type("Meth", (_Null,), {"name": "meth-test", "params": (Param("velocity", 1.0),)}))
+    with pytest.raises(ConfigError, match="parameter 'a-b' is not allowed"):
+        register_model(type("Dash", (_Null,), {"name": "dash-test", "params": (Param("a-b", 1.0),)}))
+    assert not {"pos-test", "twice-test", "meth-test", "dash-test", ""} & set(EVADER_MODELS)

@@ -1,36 +1,17 @@
-"""Every wire schema of cic_swarm, with one validating decoder.
+"""Every wire schema of cic_swarm, each declared once, with one generic encoder and one strict decoder.
 
-The full schema, written for a client in any language, is ``cic_swarm/transport/SCHEMA.md``; this docstring is
-the short form.
+A message is a frozen dataclass whose fields are declared by field specs — ``k: int = uint(...)``,
+``x: FloatArray = f64(("M", 2), ...)``, ``S = sym("D", ..., definite=True)`` — and all else follows from that
+one declaration: the constructor's validation, ``encode()``, :func:`decode`, the checks against the
+scenario's :class:`Limits`, and the tables of ``SCHEMA.md`` (:func:`schema_markdown`).
 
-A message is a msgpack map with string keys::
+Shapes use symbols. Upper-case ones are the scenario's (``M`` evaders, ``N`` herders, ``D`` = 2M + 2N, even
+and >= 4), checked against :class:`Limits` when :func:`decode` is given them; lower-case ones (``n``, ``h``)
+are bound by their first use. Either kind must agree wherever it recurs within one message.
 
-    {"v": 1, "type": "<type>", "run": "<run id>", <fields...>}
-
-Arrays are maps ``{"dtype": "<f8" | "<i8", "shape": [n0, n1, ...], "data": <bin>}`` holding the C-order
-little-endian bytes; symmetric matrices are ``{"dtype": "<f8", "sym": n, "data": <bin>}`` holding the
-n(n+1)/2 entries of the upper triangle, row by row (``A[0,0], A[0,1], ..., A[0,n-1], A[1,1], ...``).
-
-=================  =====================  ================================================================
-type               class                  fields (M evaders, N herders, d = 2M + 2N)
-=================  =====================  ================================================================
-``tick``           :class:`Tick`          k, t, x (M,2), u (N,2), x_ref (M,2), xdot_ref (M,2)
-``meas``           :class:`Measurement`   k, herder, indices (n,) int, z (n,2), R
-``info``           :class:`InfoPair`      round, herder, k, position (2,), c (d,), C sym d, s (d,), S sym d
-``cmd``            :class:`Command`       k, herder, udot (2,)
-``herder_status``  :class:`HerderStatus`  k, herder, x_hat (M,2), u_hat (N,2), trace_P, lam (n,),
-                                          neighbours [int]*n, gap, solve_ms, rejected, nees | nil,
-                                          missed_rounds, gossip_age_ms
-``world_status``   :class:`WorldStatus`   k, t, state, detail {str: float | str | nil}
-``start``          :class:`Start`         mode, t0, herders [int]
-``stop``           :class:`Stop`          reason
-``scenario``       :class:`ScenarioDoc`   toml
-=================  =====================  ================================================================
-
-Constructing a message validates everything that does not depend on the scenario (types, shapes relative to
-each other, finite values, ranges) and raises ``ValueError``/``TypeError``; :func:`decode` additionally
-checks the version, the run id, unknown or missing fields, and, given :class:`Limits`, every size and index
-against the scenario. :func:`decode` raises only :class:`~cic_swarm.errors.DecodeError`.
+Constructing a message validates everything that does not depend on the scenario and raises
+``ValueError``/``TypeError`` naming the type and field (``tick.x: ...``); :func:`decode` raises only
+:class:`~cic_swarm.errors.DecodeError`, whose ``reason`` is one of :data:`REJECT_REASONS`.
 """
 
 from __future__ import annotations
@@ -38,25 +19,31 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, ClassVar, Final, Literal, TypeAlias, TypeVar, cast, overload
+import operator
+import re
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, ClassVar, Final, Literal, TypeAlias, TypeVar, cast, dataclass_transform, overload
 
 import msgpack
 import numpy as np
 import numpy.typing as npt
 from scipy.linalg.lapack import dpotrf as _potrf
 
+from cic_swarm.core.errors import REASON_MEANINGS, REJECT_REASONS
+from cic_swarm.core.kalman import InfoPair
 from cic_swarm.errors import ConfigError, DecodeError
 from cic_swarm.transport.keys import validate_run
 
 __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
+    "REJECT_REASONS",
     "SCHEMA_VERSION",
     "Command",
     "HerderStatus",
-    "InfoPair",
+    "Info",
     "Limits",
     "Measurement",
     "Message",
@@ -66,35 +53,41 @@ __all__ = [
     "Tick",
     "WorldStatus",
     "decode",
+    "schema_markdown",
     "to_jsonable",
 ]
 
 SCHEMA_VERSION: Final = 1
 MAX_PAYLOAD_BYTES: Final = 4 * 1024 * 1024
-"""Larger payloads are rejected before parsing (the largest real message, InfoPair at d = 110, is ~100 kB)."""
+"""Larger payloads are rejected before parsing (the largest real message, Info at d = 110, is ~100 kB)."""
 MAX_ENTITIES: Final = 10_000
-"""Bound on M, N and any array length when no :class:`Limits` are given."""
+"""Bound on herder ids (and twice it on entity indices) when no :class:`Limits` are given."""
+MAX_DIM: Final = 4 * MAX_ENTITIES
+"""Bound on every array dimension and list length."""
 MAX_INT: Final = 2**53
 """Integers (ticks, rounds, counts) must be in [0, 2**53): exact in a float64 / JavaScript number."""
 MAX_SHORT_STR: Final = 1024
 MAX_TOML_CHARS: Final = 1_000_000
 MAX_DETAIL_ITEMS: Final = 64
+MODE_PATTERN: Final = r"[a-z][a-z0-9_]{0,31}"
+"""A stepping mode is a short registered name (the registry lives with the runtime, not on the wire)."""
 
 FloatArray: TypeAlias = npt.NDArray[np.float64]
 IntArray: TypeAlias = npt.NDArray[np.int64]
 WorldState = Literal["waiting", "running", "done", "failed"]
 WORLD_STATES: Final[tuple[str, ...]] = ("waiting", "running", "done", "failed")
-RunMode = Literal["lockstep", "realtime"]
-RUN_MODES: Final[tuple[str, ...]] = ("lockstep", "realtime")
+RunMode: TypeAlias = str
+"""A stepping mode name matching :data:`MODE_PATTERN`."""
 DetailValue: TypeAlias = float | str | None
 Payload: TypeAlias = bytes | bytearray | memoryview
+Dims: TypeAlias = dict[str, tuple[int, str]]
+"""Symbol -> (its size, the field that bound it), while one message is checked."""
 
-_F8: Final = "<f8"
-_I8: Final = "<i8"
-_ENVELOPE: Final = frozenset({"v", "type", "run"})
+_LITTLE: Final = sys.byteorder == "little"
+_REQUIRED: Final[Any] = dataclasses.MISSING
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Limits:
     """The sizes a scenario fixes, against which :func:`decode` checks every message.
 
@@ -126,51 +119,57 @@ class Limits:
         return 2 * self.entities
 
 
-# ---------------------------------------------------------------------------------------------------------
-# Field coercion used by the constructors (ValueError / TypeError; decode() turns them into DecodeError).
-# ---------------------------------------------------------------------------------------------------------
-def _int(name: str, value: object, *, lo: int = 0, hi: int = MAX_INT) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    out = int(value)
-    if not lo <= out < hi:
-        raise ValueError(f"{name}={out} out of range [{lo}, {hi})")
-    return out
+@dataclasses.dataclass(frozen=True)
+class _Size:
+    """A size the scenario fixes: a shape symbol (M, N, D) or the bound of an id (N, M+N)."""
+
+    what: str
+    of: Callable[[Limits], int]
+    cap: int
+    """The bound of an id below this size when no limits are given."""
+    even_from: int = 0
+    """If > 0, the size must be even and at least this (the state dimension)."""
 
 
-def _float(name: str, value: object, *, lo: float = -math.inf, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise TypeError(f"{name} must be a float, got {type(value).__name__}")
-    out = float(value)
-    if not math.isfinite(out):
-        raise ValueError(f"{name}={out} is not finite")
-    if positive and out <= 0.0:
-        raise ValueError(f"{name}={out} must be > 0")
-    if out < lo:
-        raise ValueError(f"{name}={out} must be >= {lo}")
-    return out
+_SCENARIO: Final[Mapping[str, _Size]] = {
+    "M": _Size("M evaders", lambda lim: lim.evaders, MAX_ENTITIES),
+    "N": _Size("N herders", lambda lim: lim.herders, MAX_ENTITIES),
+    "M+N": _Size("M + N entities", lambda lim: lim.entities, 2 * MAX_ENTITIES),
+    "D": _Size("D = 2M + 2N", lambda lim: lim.d, MAX_DIM, even_from=4),
+}
 
 
-def _str(name: str, value: object, *, max_len: int = MAX_SHORT_STR, choices: Sequence[str] = ()) -> str:
-    if not isinstance(value, str):
-        raise TypeError(f"{name} must be a str, got {type(value).__name__}")
-    if len(value) > max_len:
-        raise ValueError(f"{name} has {len(value)} characters, more than {max_len}")
-    if choices and value not in choices:
-        raise ValueError(f"{name}={value!r} is not one of {tuple(choices)}")
-    return value
+class _Unfit(Exception):
+    """A value that does not fit the scenario's :class:`Limits` (reason ``limits``; not a ValueError)."""
 
 
-def _ids(name: str, value: object, *, max_len: int = MAX_ENTITIES) -> tuple[int, ...]:
-    if isinstance(value, str | bytes) or not isinstance(value, Sequence | np.ndarray):
-        raise TypeError(f"{name} must be a sequence of ints, got {type(value).__name__}")
-    items = list(value)
-    if len(items) > max_len:
-        raise ValueError(f"{name} has {len(items)} entries, more than {max_len}")
-    out = tuple(_int(f"{name}[{j}]", v, hi=MAX_ENTITIES) for j, v in enumerate(items))
-    if len(set(out)) != len(out):
-        raise ValueError(f"{name} has duplicate entries: {list(out)}")
-    return out
+def _bind(dims: Dims, limits: Limits | None, key: str, pattern: str, sym: str, size: int) -> None:
+    """Bind the symbol ``sym`` to ``size`` in this message, or check it against its earlier binding."""
+    seen = dims.get(sym)
+    if seen is not None:
+        if seen[0] != size:
+            raise ValueError(f"shape {pattern} has {sym} = {size}, but {seen[1]} has {sym} = {seen[0]}")
+        return
+    if size > MAX_DIM:
+        raise ValueError(f"shape {pattern} has {sym} = {size}, more than {MAX_DIM}")
+    scenario = _SCENARIO.get(sym)
+    if scenario is not None:
+        if scenario.even_from and (size < scenario.even_from or size % 2):
+            raise ValueError(f"shape {pattern} has {sym} = {size}: {scenario.what} must be even and >= 4")
+        if limits is not None and size != scenario.of(limits):
+            want = f"{scenario.of(limits)} ({scenario.what})"
+            raise _Unfit(f"shape {pattern} has {sym} = {size}, but the scenario has {want}")
+    dims[sym] = (size, key)
+
+
+def _below(limits: Limits | None, bound: str | None, value: int) -> None:
+    """Check an id against the scenario size it is declared below, if limits are given."""
+    if bound is not None and limits is not None and value >= _SCENARIO[bound].of(limits):
+        raise _Unfit(f"{value} out of range [0, {_SCENARIO[bound].of(limits)}) ({_SCENARIO[bound].what})")
+
+
+def _frozen_layout(a: np.ndarray[Any, Any]) -> bool:
+    return not a.flags.writeable and a.flags.c_contiguous
 
 
 def _frozen(a: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
@@ -179,838 +178,662 @@ def _frozen(a: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
     return a
 
 
-_EMPTY_PLAN: Final = _frozen(np.zeros((0, 2)))
-"""The plan of a command that covers its own step only (shared, read-only)."""
+def _finite(flat: np.ndarray[Any, Any]) -> bool:
+    """Whether every entry of a 1-D array is finite (count_nonzero costs half of ``.all()``)."""
+    return bool(np.count_nonzero(np.isfinite(flat)) == flat.size)
 
 
-def _float_array(name: str, value: object, shape: tuple[int | None, ...]) -> FloatArray:
-    """Copy ``value`` to a read-only float64 array of the given shape pattern (None = any length).
-
-    A read-only C-contiguous float64 array (what decoding makes, or a field of another message) is taken as
-    it is, without a copy.
-    """
-    if (
-        type(value) is np.ndarray
-        and value.dtype == np.float64
-        and not value.flags.writeable
-        and value.flags.c_contiguous
-    ):
-        _check_shape(name, value, shape)
-        _check_finite(name, value)
-        return value
-    raw = np.asarray(value)
-    if raw.dtype.kind not in "fiu":
-        raise TypeError(f"{name} must be a real numeric array, got dtype {raw.dtype}")
-    _check_shape(name, raw, shape)
-    out = np.array(raw, dtype=np.float64, copy=True)
-    _check_finite(name, out)
-    return _frozen(out)
+def _first_bad(flat: np.ndarray[Any, Any]) -> int:
+    return int(np.flatnonzero(~np.isfinite(flat))[0])
 
 
-def _check_shape(name: str, a: np.ndarray[Any, Any], shape: tuple[int | None, ...]) -> None:
-    if a.ndim != len(shape) or any(
-        want is not None and got != want for got, want in zip(a.shape, shape, strict=True)
-    ):
-        pattern = tuple("n" if n is None else n for n in shape)
-        raise ValueError(f"{name} must have shape {pattern}, got {a.shape}".replace("'n'", "n"))
-    if any(n > MAX_ENTITIES * 4 for n in a.shape):
-        raise ValueError(f"{name} shape {a.shape} is too large")
-
-
-def _check_finite(name: str, a: FloatArray) -> None:
-    if not np.isfinite(a).all():
-        bad = int(np.flatnonzero(~np.isfinite(a))[0])
-        raise ValueError(f"{name} has a non-finite value at flat index {bad}")
-
-
-def _index_array(name: str, value: object) -> IntArray:
-    raw = np.asarray(value)
-    if raw.size == 0 and raw.ndim == 1:
-        raw = raw.astype(np.int64)
-    if raw.dtype.kind not in "iu":
-        raise TypeError(f"{name} must be an integer array, got dtype {raw.dtype}")
-    if raw.ndim != 1:
-        raise ValueError(f"{name} must have shape (n,), got {raw.shape}")
-    if raw.size > MAX_ENTITIES * 2:
-        raise ValueError(f"{name} has {raw.size} entries, too many")
-    out = np.array(raw, dtype=np.int64, copy=True)
-    if out.size and (out.min() < 0 or out.max() >= 2 * MAX_ENTITIES):
-        raise ValueError(f"{name} has an entity index out of range: min {out.min()}, max {out.max()}")
-    if np.unique(out).size != out.size:
-        raise ValueError(f"{name} has duplicate entity indices")
-    return _frozen(out)
-
-
-def _sym_matrix(name: str, value: object, n: int, *, definite: bool) -> FloatArray:
-    """A read-only symmetric (n, n) matrix: the upper triangle of ``value`` mirrored.
-
-    The upper triangle is what goes on the wire, so mirroring here makes a message equal to its decoded copy.
-    A matrix that is not symmetric to 1e-9 relative is an error, not silently symmetrized.
-    """
-    a = _float_array(name, value, (n, n))
-    if np.array_equal(a, a.T):  # exactly symmetric (always, after decoding): nothing to mirror
-        out = a
-    else:
-        scale = max(1.0, float(np.abs(a).max(initial=0.0)))
-        if float(np.abs(a - a.T).max(initial=0.0)) > 1e-9 * scale:
-            raise ValueError(f"{name} is not symmetric (max |A - A^T| = {float(np.abs(a - a.T).max()):.3g})")
-        out = np.triu(a) + np.triu(a, 1).T
-    _check_definite(name, out, definite=definite)
-    return _frozen(out)
-
-
-def _check_state_dim(d: int) -> None:
-    if d < 4 or d % 2:
-        raise ValueError(f"c has length {d}: the state dimension d = 2M + 2N must be even and >= 4")
-
-
-def _check_definite(name: str, out: FloatArray, *, definite: bool) -> None:
-    diag = np.diagonal(out)
-    if definite:
-        if np.any(diag <= 0.0):
-            raise ValueError(f"{name} must be positive definite (diagonal entry <= 0)")
-        _factor, info = _potrf(out, lower=True, clean=False)  # LAPACK directly: no wrapper, no copy back
-        if info != 0:
-            raise ValueError(f"{name} must be positive definite (Cholesky failed)")
-    elif np.any(diag < 0.0):
-        raise ValueError(f"{name} must be positive semi-definite (negative diagonal entry)")
-
-
-def _detail(name: str, value: object) -> dict[str, DetailValue]:
-    if not isinstance(value, Mapping):
-        raise TypeError(f"{name} must be a map of str to float | str | None, got {type(value).__name__}")
-    if len(value) > MAX_DETAIL_ITEMS:
-        raise ValueError(f"{name} has {len(value)} entries, more than {MAX_DETAIL_ITEMS}")
-    out: dict[str, DetailValue] = {}
-    for key, item in value.items():
-        key_s = _str(f"{name} key", key, max_len=64)
-        if item is None:
-            out[key_s] = None
-        elif isinstance(item, str):
-            out[key_s] = _str(f"{name}[{key_s!r}]", item)
-        else:
-            out[key_s] = _float(f"{name}[{key_s!r}]", item)
-    return out
+def _retyped(exc: Exception, message: str) -> Exception:
+    """A TypeError or ValueError like ``exc``, with a message that says where it happened."""
+    return (TypeError if isinstance(exc, TypeError) else ValueError)(message)
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Wire packing
+# Field specs
 # ---------------------------------------------------------------------------------------------------------
-def _pack_array(a: np.ndarray[Any, Any], dtype: str) -> dict[str, Any]:
-    return {"dtype": dtype, "shape": list(a.shape), "data": np.ascontiguousarray(a, dtype=dtype).tobytes()}
+class _Field:
+    """A field spec: checks a Python value, reads one from the wire map, packs it, and describes itself.
 
+    ``key`` is its attribute and wire name and ``path`` where a message holds its value (``pair.c`` in a
+    group), both set when the message class is declared; ``wire`` and ``rule`` are its SCHEMA.md columns.
+    """
 
-@functools.lru_cache(maxsize=16)
-def _triu(n: int) -> tuple[IntArray, IntArray]:
-    rows, cols = np.triu_indices(n)
-    return _frozen(rows.astype(np.int64)), _frozen(cols.astype(np.int64))
+    key = path = wire = rule = ""
+    below: str | None = None
+    """The scenario size (``N``, ``M+N``) an id must be below."""
 
+    def __init__(self, doc: str, default: Any = _REQUIRED, **options: Any) -> None:
+        self.doc, self.default = doc, default
+        vars(self).update(options)
 
-def _pack_sym(a: FloatArray) -> dict[str, Any]:
-    n = a.shape[0]
-    rows, cols = _triu(n)
-    return {"dtype": _F8, "sym": n, "data": np.ascontiguousarray(a[rows, cols], dtype=_F8).tobytes()}
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> Any:
+        """The canonical ``value``: ValueError or TypeError if invalid, _Unfit if not the scenario's."""
+        raise NotImplementedError
 
+    def read(self, raw: Any, dims: Dims, limits: Limits | None) -> Any:
+        """The value of the msgpack object ``raw`` (a scalar is read as the constructor checks it)."""
+        return self.check(raw, dims, limits)
 
-@functools.lru_cache(maxsize=16)
-def _tri_map(n: int) -> IntArray:
-    """(n, n) indices into the packed upper triangle: A = packed[_tri_map(n)] is the mirrored matrix."""
-    rows, cols = _triu(n)
-    out = np.empty((n, n), dtype=np.intp)
-    idx = np.arange(rows.size, dtype=np.intp)
-    out[rows, cols] = idx
-    out[cols, rows] = idx
-    return _frozen(out)
-
-
-_TRI_MAP_MAX = 512
-"""Largest order whose index map is cached (an n² map; larger matrices are mirrored in place)."""
-
-
-def _unpack_sym(data: bytes, n: int) -> FloatArray:
-    values = np.frombuffer(data, dtype=_F8)
-    if n <= _TRI_MAP_MAX:
-        return _frozen(values[_tri_map(n)])  # one gather, exactly symmetric
-    rows, cols = _triu(n)
-    out = np.zeros((n, n), dtype=np.float64)
-    out[rows, cols] = values
-    out[cols, rows] = values
-    return _frozen(out)
-
-
-class _Reader:
-    """Pulls typed fields out of a decoded map, naming the message and field in every error."""
-
-    def __init__(self, type_name: str, fields: dict[str, Any]) -> None:
-        self._type = type_name
-        self._fields = fields
-        self._seen: set[str] = set(_ENVELOPE)
-
-    def _fail(self, name: str, why: str) -> DecodeError:
-        return DecodeError(f"{self._type}.{name}: {why}")
-
-    def raw(self, name: str) -> Any:
-        if name not in self._fields:
-            raise DecodeError(f"{self._type}: missing field {name!r}")
-        self._seen.add(name)
-        return self._fields[name]
-
-    def int_(self, name: str, *, lo: int = 0, hi: int = MAX_INT) -> int:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self._fail(name, f"expected an integer, got {type(value).__name__}")
-        if not lo <= value < hi:
-            raise self._fail(name, f"{value} out of range [{lo}, {hi})")
+    def pack(self, value: Any) -> Any:
+        """The msgpack object of ``value`` (this one, ``value`` itself, stays out of the compiled encoder)."""
         return value
 
-    def float_(self, name: str) -> float:
-        value = self.raw(name)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise self._fail(name, f"expected a float, got {type(value).__name__}")
-        if not math.isfinite(value):
-            raise self._fail(name, f"{value} is not finite")
-        return float(value)
 
-    def str_(self, name: str) -> str:
-        value = self.raw(name)
+class _Int(_Field):
+    hi = MAX_INT
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> int:
+        out: int = value
+        if type(value) is not int:
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise TypeError(f"expected an int, got {type(value).__name__}")
+            out = int(value)
+        if not 0 <= out < self.hi:
+            raise ValueError(f"{out} out of range [0, {self.hi})")
+        _below(limits, self.below, out)
+        return out
+
+
+class _Real(_Field):
+    ge: float | None = None
+    gt: float | None = None
+    nullable = False
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> float | None:
+        if value is None and self.nullable:
+            return None
+        out: float = value
+        if type(value) is not float:
+            if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+                raise TypeError(f"expected a float, got {type(value).__name__}")
+            out = float(value)
+        if not math.isfinite(out):
+            raise ValueError(f"{out} is not finite")
+        if self.gt is not None and out <= self.gt:
+            raise ValueError(f"{out} must be > {self.gt:g}")
+        if self.ge is not None and out < self.ge:
+            raise ValueError(f"{out} must be >= {self.ge:g}")
+        return out
+
+
+class _Text(_Field):
+    max_len = MAX_SHORT_STR
+    choices: tuple[str, ...] = ()
+    pattern: str | None = None
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> str:
         if not isinstance(value, str):
-            raise self._fail(name, f"expected a string, got {type(value).__name__}")
+            raise TypeError(f"expected a str, got {type(value).__name__}")
+        if len(value) > self.max_len:
+            raise ValueError(f"{len(value)} characters, more than {self.max_len}")
+        if self.choices and value not in self.choices:
+            raise ValueError(f"{value!r} is not one of {self.choices}")
+        if self.pattern is not None and not re.fullmatch(self.pattern, value):
+            raise ValueError(f"{value!r} does not match {self.pattern}")
         return value
 
-    def int_list(self, name: str) -> list[int]:
-        value = self.raw(name)
-        if not isinstance(value, list):
-            raise self._fail(name, f"expected an array of integers, got {type(value).__name__}")
-        if len(value) > MAX_ENTITIES:
-            raise self._fail(name, f"{len(value)} entries, more than {MAX_ENTITIES}")
+
+class _Ids(_Field):
+    below = "N"
+    length: str | None = None
+    min_len = 0
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> tuple[int, ...]:
+        if isinstance(value, str | bytes) or not isinstance(value, Sequence | np.ndarray):
+            raise TypeError(f"expected an array of ints, got {type(value).__name__}")
+        if not self.min_len <= len(value) <= MAX_DIM:
+            raise ValueError(f"has {len(value)} entries, must have {self.min_len} to {MAX_DIM}")
         for j, item in enumerate(value):
-            if isinstance(item, bool) or not isinstance(item, int):
-                raise self._fail(name, f"entry {j} is {type(item).__name__}, expected an integer")
-        return value
+            if type(item) is bool or not isinstance(item, int | np.integer) or not 0 <= item < MAX_ENTITIES:
+                raise ValueError(f"entry {j} = {item!r:.20} is not an id in [0, {MAX_ENTITIES})")
+        out = tuple(map(int, value))
+        if len(set(out)) != len(out):
+            raise ValueError(f"has duplicate entries: {list(out)}")
+        if self.length is not None:
+            _bind(dims, limits, self.key, f"({self.length},)", self.length, len(out))
+        if out:
+            _below(limits, self.below, max(out))
+        return out
 
-    def map_(self, name: str) -> dict[str, Any]:
-        value = self.raw(name)
-        if not isinstance(value, dict):
-            raise self._fail(name, f"expected a map, got {type(value).__name__}")
-        return value
 
-    def _array_map(self, name: str, keys: frozenset[str]) -> dict[str, Any]:
-        value = self.raw(name)
-        if not isinstance(value, dict):
-            raise self._fail(
-                name, f"expected an array map {{{', '.join(sorted(keys))}}}, got {type(value).__name__}"
-            )
-        if set(value) != keys:
-            raise self._fail(
-                name, f"array map must have exactly the keys {sorted(keys)}, got {sorted(value)}"
-            )
-        if not isinstance(value["data"], bytes):
-            raise self._fail(name, f"array data must be msgpack bin, got {type(value['data']).__name__}")
-        return value
+class _Detail(_Field):
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> dict[str, DetailValue]:
+        if not isinstance(value, Mapping):
+            raise TypeError(f"expected a map of str to float | str | None, got {type(value).__name__}")
+        if len(value) > MAX_DETAIL_ITEMS:
+            raise ValueError(f"has {len(value)} entries, more than {MAX_DETAIL_ITEMS}")
+        out: dict[str, DetailValue] = {}
+        for key, item in value.items():
+            spec = _TEXT if isinstance(item, str) else _FLOAT
+            try:
+                out[_KEY.check(key, dims, None)] = None if item is None else spec.check(item, dims, None)
+            except (ValueError, TypeError) as exc:
+                raise _retyped(exc, f"[{key!r:.70}]: {exc}") from None
+        return out
 
-    def array(self, name: str, dtype: str, ndim: int) -> np.ndarray[Any, Any]:
-        """A dense array of ``ndim`` dimensions (shapes are checked by the constructor and limits)."""
-        m = self._array_map(name, frozenset({"dtype", "shape", "data"}))
-        if m["dtype"] != dtype:
-            raise self._fail(name, f"dtype must be {dtype!r}, got {m['dtype']!r}")
-        shape = m["shape"]
-        if not isinstance(shape, list) or len(shape) != ndim:
-            raise self._fail(name, f"shape must be a list of {ndim} integers, got {shape!r}")
+
+_KEY: Final = _Text("", max_len=64)
+_TEXT: Final = _Text("")
+_FLOAT: Final = _Real("")
+
+
+def _array_map(raw: Any, keys: frozenset[str], dtype: str) -> bytes:
+    """The ``data`` of a wire array map, after checking its keys and dtype."""
+    if type(raw) is not dict:
+        raise TypeError(f"expected an array map {{{', '.join(sorted(keys))}}}, got {type(raw).__name__}")
+    if raw.keys() != keys:
+        raise ValueError(f"array map must have exactly the keys {sorted(keys)}, got {sorted(map(str, raw))}")
+    if raw["dtype"] != dtype:
+        raise ValueError(f"dtype must be {dtype!r}, got {raw['dtype']!r:.40}")
+    if type(raw["data"]) is not bytes:
+        raise TypeError(f"array data must be msgpack bin, got {type(raw['data']).__name__}")
+    data: bytes = raw["data"]
+    return data
+
+
+class _Array(_Field):
+    """A dense ``<f8`` array (finite) or ``<i8`` array (unique ids ``below`` a size) of a symbolic shape."""
+
+    def __init__(self, doc: str, default: Any, dtype: str, shape: tuple[int | str, ...], below: str | None):
+        pattern = "(" + ", ".join(map(str, shape)) + ("," if len(shape) == 1 else "") + ")"
+        rule = "finite" if dtype == "<f8" else f"unique, each < {below}"
+        super().__init__(doc, default, below=below, wire=f"`{dtype}` {pattern}", rule=rule)
+        self.dtype, self.shape, self.pattern = dtype, shape, pattern
+        self.fixed = tuple((i, size) for i, size in enumerate(shape) if isinstance(size, int))
+        self.symbols = tuple((i, sym) for i, sym in enumerate(shape) if isinstance(sym, str))
+        self.np_dtype = np.dtype(np.float64 if dtype == "<f8" else np.int64)
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> np.ndarray[Any, Any]:
+        a = value  # read-only, C-contiguous, of the dtype (decoded, or another message's): kept as it is
+        if type(a) is not np.ndarray or a.dtype != self.np_dtype or not _frozen_layout(a):
+            a = np.asarray(value)
+            if a.dtype.kind not in ("fiu" if self.dtype == "<f8" else "iu") and a.size:
+                kind = "a real numeric" if self.dtype == "<f8" else "an integer"
+                raise TypeError(f"expected {kind} array, got dtype {a.dtype}")
+            a = _frozen(np.array(a, dtype=self.np_dtype, copy=True))
+        self._check(a, a.reshape(-1), dims, limits)
+        return a
+
+    def _check(self, a: npt.NDArray[Any], flat: npt.NDArray[Any], dims: Dims, limits: Limits | None) -> None:
+        shape = a.shape
+        if len(shape) != len(self.shape) or (self.fixed and any(shape[i] != n for i, n in self.fixed)):
+            raise ValueError(f"must have shape {self.pattern}, got {shape}")
+        for i, sym in self.symbols:
+            _bind(dims, limits, self.key, self.pattern, sym, shape[i])
+        if self.dtype == "<f8":
+            if not _finite(flat):
+                raise ValueError(f"has a non-finite value at flat index {_first_bad(flat)}")
+        elif a.size:
+            lo, hi, cap = int(a.min()), int(a.max()), _SCENARIO[self.below or "M+N"].cap
+            if lo < 0 or hi >= cap:
+                raise ValueError(f"has a value out of range [0, {cap}): min {lo}, max {hi}")
+            if np.unique(a).size != a.size:
+                raise ValueError("has duplicate values")
+            _below(limits, self.below, hi)
+
+    def read(self, raw: Any, dims: Dims, limits: Limits | None) -> np.ndarray[Any, Any]:
+        data, shape = _array_map(raw, _DENSE, self.dtype), raw["shape"]
+        if type(shape) is not list or len(shape) != len(self.shape):
+            raise ValueError(f"shape must be a list of {len(self.shape)} ints, got {shape!r:.80}")
         for n in shape:
-            if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 4 * MAX_ENTITIES:
-                raise self._fail(name, f"shape {shape!r} has an invalid dimension {n!r}")
-        count = math.prod(shape)
-        if len(m["data"]) != 8 * count:
-            raise self._fail(name, f"data has {len(m['data'])} bytes, shape {shape} needs {8 * count}")
-        return np.frombuffer(m["data"], dtype=dtype).reshape(shape)
+            if type(n) is not int or not 0 <= n <= MAX_DIM:
+                raise ValueError(f"shape {shape!r:.80} has an invalid dimension {n!r:.20}")
+        if len(data) != 8 * math.prod(shape):
+            raise ValueError(f"data has {len(data)} bytes, shape {shape} needs {8 * math.prod(shape)}")
+        flat = np.frombuffer(data, dtype=self.dtype)
+        a = flat.reshape(shape)
+        self._check(a, flat, dims, limits)
+        return a
 
-    def sym(self, name: str) -> FloatArray:
-        m = self._array_map(name, frozenset({"dtype", "sym", "data"}))
-        if m["dtype"] != _F8:
-            raise self._fail(name, f"dtype must be {_F8!r}, got {m['dtype']!r}")
-        n = m["sym"]
-        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 4 * MAX_ENTITIES:
-            raise self._fail(name, f"sym must be a matrix order in [0, {4 * MAX_ENTITIES}], got {n!r}")
-        need = 8 * n * (n + 1) // 2
-        if len(m["data"]) != need:
-            raise self._fail(
-                name, f"sym data has {len(m['data'])} bytes, the upper triangle of n={n} needs {need}"
-            )
-        return _unpack_sym(m["data"], n)
-
-    def finish(self) -> None:
-        extra = set(self._fields) - self._seen
-        if extra:
-            raise DecodeError(f"{self._type}: unknown field(s) {sorted(extra)}")
+    def pack(self, value: Any) -> Any:
+        data = value.tobytes() if _LITTLE else value.astype(self.dtype).tobytes()
+        return {"dtype": self.dtype, "shape": list(value.shape), "data": data}
 
 
-def _limit(type_name: str, name: str, value: int, bound: int, what: str) -> None:
-    if value >= bound:
-        raise DecodeError(f"{type_name}.{name}: {value} out of range [0, {bound}) ({what})")
+_DENSE: Final = frozenset({"dtype", "shape", "data"})
+_SYM: Final = frozenset({"dtype", "sym", "data"})
+_GATHER_MAX: Final = 512
+"""Largest order whose (n, n) gather map is cached; larger matrices are mirrored through their mask."""
 
 
-def _rows(type_name: str, name: str, a: np.ndarray[Any, Any], rows: int, what: str) -> None:
-    if a.shape[0] != rows:
-        raise DecodeError(f"{type_name}.{name}: expected {rows} rows ({what}), got shape {a.shape}")
+@functools.lru_cache(maxsize=16)
+def _upper(n: int) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.intp]]:
+    """The upper-triangle mask of order n (True row by row, as on the wire) and the (n, n) gather map."""
+    mask = np.triu(np.ones((n, n), dtype=bool))
+    rows, cols = np.nonzero(mask)
+    gather = np.empty((n, n), dtype=np.intp)
+    gather[rows, cols] = gather[cols, rows] = np.arange(rows.size)
+    return _frozen(mask), _frozen(gather)
+
+
+def _mask(n: int) -> npt.NDArray[np.bool_]:
+    return _upper(n)[0] if n <= _GATHER_MAX else np.triu(np.ones((n, n), dtype=bool))
+
+
+class _Sym(_Array):
+    """A symmetric float64 matrix of order ``dim`` sent as its upper triangle: PSD, or positive definite."""
+
+    def __init__(self, doc: str, dim: str, definite: bool) -> None:
+        super().__init__(doc, _REQUIRED, "<f8", (dim, dim), None)
+        self.dim, self.definite, self.wire = dim, definite, f"sym `<f8` {self.pattern}"
+        self.rule = "positive definite" if definite else "positive semi-definite"
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> FloatArray:
+        a: FloatArray = super().check(value, dims, limits)
+        if not np.array_equal(a, a.T):  # mirror the upper triangle (what is sent) if nearly symmetric
+            asym = float(np.abs(a - a.T).max())
+            if asym > 1e-9 * max(1.0, float(np.abs(a).max())):
+                raise ValueError(f"is not symmetric (max |A - A^T| = {asym:.3g})")
+            a = _frozen(np.triu(a) + np.triu(a, 1).T)
+        self._definite(a)
+        return a
+
+    def read(self, raw: Any, dims: Dims, limits: Limits | None) -> FloatArray:
+        data, n = _array_map(raw, _SYM, "<f8"), raw["sym"]
+        if type(n) is not int or not 0 <= n <= MAX_DIM:
+            raise ValueError(f"sym must be a matrix order in [0, {MAX_DIM}], got {n!r:.20}")
+        if len(data) != 4 * n * (n + 1):
+            raise ValueError(f"sym data has {len(data)} bytes, the triangle of n={n} needs {4 * n * (n + 1)}")
+        packed = np.frombuffer(data, dtype="<f8")
+        if not _finite(packed):
+            raise ValueError(f"has a non-finite value at packed index {_first_bad(packed)}")
+        _bind(dims, limits, self.key, self.pattern, self.dim, n)
+        if n <= _GATHER_MAX:
+            a: FloatArray = packed[_upper(n)[1]]  # one gather: exactly symmetric
+        else:  # the transpose's upper triangle is the lower one, in the same order
+            a = np.empty((n, n))
+            a[_mask(n)] = a.T[_mask(n)] = packed
+        a.setflags(write=False)
+        self._definite(a)
+        return a
+
+    def _definite(self, a: FloatArray) -> None:
+        if self.definite:  # LAPACK directly: no wrapper, no copy back
+            if a.size and _potrf(a, lower=True, clean=False)[1] != 0:
+                raise ValueError("must be positive definite (Cholesky failed)")
+        elif a.size and a.diagonal().min() < 0.0:
+            raise ValueError("must be positive semi-definite (negative diagonal entry)")
+
+    def pack(self, value: Any) -> Any:
+        upper = value[_mask(value.shape[0])]
+        data = upper.tobytes() if _LITTLE else upper.astype("<f8").tobytes()
+        return {"dtype": "<f8", "sym": value.shape[0], "data": data}
+
+
+class _Group(_Field):
+    """One attribute of type ``kind`` that travels as the flat wire fields ``parts``, rebuilt by ``make``."""
+
+    def __init__(self, doc: str, kind: type, make: Callable[..., Any], parts: dict[str, _Field]) -> None:
+        super().__init__(doc)
+        self.kind, self.make, self.parts = kind, make, tuple(parts.values())
+        for key, part in parts.items():
+            part.key = key
+
+    def check(self, value: Any, dims: Dims, limits: Limits | None) -> Any:
+        if not isinstance(value, self.kind):
+            raise TypeError(f"expected {self.kind.__name__}, got {type(value).__name__}")
+        old, new = [getattr(value, part.key) for part in self.parts], []
+        for part, item in zip(self.parts, old, strict=True):
+            try:
+                new.append(part.check(item, dims, limits))
+            except (ValueError, TypeError) as exc:
+                raise _retyped(exc, f"{part.key} {exc}") from None
+        return value if all(a is b for a, b in zip(old, new, strict=True)) else self.make(*new)
+
+
+# The field specifiers (dataclass_transform): each makes a spec, typed Any for ``k: int = uint(...)``.
+def uint(doc: str, *, below: str | None = None, default: Any = _REQUIRED) -> Any:
+    """An int in [0, 2**53), or an id below a scenario size (``below="N"``: a herder id < N)."""
+    hi, rule = (MAX_INT, "") if below is None else (_SCENARIO[below].cap, f"< {below}")
+    return _Int(doc, default, below=below, hi=hi, wire="int", rule=rule)
+
+
+def real(
+    doc: str,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    nullable: bool = False,
+    default: Any = _REQUIRED,
+) -> Any:
+    """A finite float (an int is accepted), >= ``ge`` or > ``gt`` if given, or None if ``nullable``."""
+    rule = (f"> {gt:g}" if gt is not None else "" if ge is None else f"≥ {ge:g}") + " or nil" * nullable
+    return _Real(doc, default, ge=ge, gt=gt, nullable=nullable, wire="float", rule=rule)
+
+
+def text(
+    doc: str,
+    *,
+    max_len: int = MAX_SHORT_STR,
+    choices: Sequence[str] = (),
+    pattern: str = "",
+    default: Any = _REQUIRED,
+) -> Any:
+    """A str of at most ``max_len`` characters, one of ``choices`` or matching ``pattern`` if given."""
+    rule = (
+        "one of " + ", ".join(f"`{c}`" for c in choices)
+        if choices
+        else f"matches `{pattern}`" * bool(pattern)
+    )
+    rule = rule or ("" if max_len == MAX_SHORT_STR else f"≤ {max_len:_} characters".replace("_", " "))
+    options = {"max_len": max_len, "choices": tuple(choices), "pattern": pattern or None}
+    return _Text(doc, default, wire="str", rule=rule, **options)
+
+
+def ids(doc: str, *, length: str | None = None, min_len: int = 0) -> Any:
+    """A list of unique herder ids (< N), of the length symbol ``length`` if given."""
+    rule = f"{'' if length is None else f'({length},) '}unique, each < N{', non-empty' if min_len else ''}"
+    return _Ids(doc, length=length, min_len=min_len, wire="array of int", rule=rule)
+
+
+def detail(doc: str, *, default: Any = _REQUIRED) -> Any:
+    """A small map of str to float, str or None."""
+    rule = f"≤ {MAX_DETAIL_ITEMS} str keys (≤ 64 characters) to float, str or nil"
+    return _Detail(doc, default, wire="map", rule=rule)
+
+
+def f64(shape: tuple[int | str, ...], doc: str, *, default: Any = _REQUIRED) -> Any:
+    """A finite float64 array of the symbolic ``shape``."""
+    return _Array(doc, default, "<f8", shape, None)
+
+
+def i64(shape: tuple[int | str, ...], doc: str, *, below: str) -> Any:
+    """An int64 array of unique values below a scenario size (``below="M+N"``: entity indices)."""
+    return _Array(doc, _REQUIRED, "<i8", shape, below)
+
+
+def sym(dim: str, doc: str, *, definite: bool) -> Any:
+    """A symmetric (dim, dim) float64 matrix: positive definite if ``definite``, else PSD (diagonal >= 0)."""
+    return _Sym(doc, dim, definite)
+
+
+def group(kind: type, make: Callable[..., Any], doc: str, **parts: Any) -> Any:
+    """An attribute of type ``kind`` sent as the flat fields ``parts``, rebuilt by ``make(*parts)``."""
+    return _Group(doc, kind, make, parts)
 
 
 # ---------------------------------------------------------------------------------------------------------
 # Messages
 # ---------------------------------------------------------------------------------------------------------
-class _Message:
-    """Base of the message dataclasses: envelope, equality that understands arrays, encode()."""
+def _same(value: Any) -> Any:
+    return value
 
-    TYPE: ClassVar[str]
+
+def _equal(a: Any, b: Any) -> bool:
+    return bool(np.array_equal(a, b) if isinstance(a, np.ndarray) or isinstance(b, np.ndarray) else a == b)
+
+
+def _jsonable(value: Any) -> Any:
+    return value.tolist() if isinstance(value, np.ndarray) else list(value) if type(value) is tuple else value
+
+
+def _encoder(type_name: str, leaves: tuple[_Field, ...]) -> Callable[[Any], bytes]:
+    """The ``encode`` of a message class: one msgpack map display of its wire fields, in wire order.
+
+    Compiled from the declaration as ``dataclasses`` compiles ``__init__``: as fast as one written by hand.
+    """
+    env: dict[str, Any] = {"packb": msgpack.packb}
+    items = [f"'v': {SCHEMA_VERSION}", f"'type': {type_name!r}", "'run': self.run"]
+    for j, leaf in enumerate(leaves):
+        value = f"self.{leaf.path}"
+        if type(leaf).pack is not _Field.pack:
+            env[f"pack{j}"] = leaf.pack
+            value = f"pack{j}({value})"
+        items.append(f"{leaf.key!r}: {value}")
+    exec(f"def encode(self):\n    return packb({{{', '.join(items)}}}, use_bin_type=True)", env)
+    encode: Callable[[Any], bytes] = env["encode"]
+    encode.__doc__ = _Message.encode.__doc__
+    return encode
+
+
+_FIELDS_HEADING: Final = "\n\n    Fields\n    ------\n"
+"""Where the generated field list starts in a message's docstring."""
+
+
+@dataclass_transform(
+    frozen_default=True,
+    eq_default=False,
+    field_specifiers=(uint, real, text, ids, detail, f64, i64, sym, group),
+)
+class _Declared:
+    """Makes each subclass a frozen dataclass of the field specs in its body, and compiles its encoder."""
+
+    TYPE: ClassVar[str] = ""
+    """The ``type`` of the message on the wire."""
+    FIELDS: ClassVar[tuple[_Field, ...]] = ()
+    LEAVES: ClassVar[tuple[_Field, ...]] = ()
+    """The wire fields, in wire order (a group's parts in its place)."""
+    _GET: ClassVar[operator.attrgetter[Any]]
+    """``run`` and the values of :attr:`LEAVES`, as a tuple."""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        specs = {key: spec for key, spec in vars(cls).items() if isinstance(spec, _Field)}
+        for key, spec in specs.items():
+            spec.key = spec.path = key
+            if spec.default is _REQUIRED:
+                delattr(cls, key)
+            elif type(spec.default).__hash__ is None:  # an array or a dict: one shared, never mutated
+                setattr(cls, key, dataclasses.field(default_factory=functools.partial(_same, spec.default)))
+            else:
+                setattr(cls, key, spec.default)
+            for part in spec.parts if isinstance(spec, _Group) else ():
+                part.path = f"{key}.{part.key}"
+        dataclasses.dataclass(frozen=True, eq=False)(cls)
+        if not specs:
+            return
+        if undeclared := {f.name for f in dataclasses.fields(cast(Any, cls))} - {"run", *specs}:
+            raise TypeError(f"{cls.__name__}: fields {sorted(undeclared)} have no field spec")
+        cls.FIELDS = tuple(specs.values())
+        cls.LEAVES = tuple(p for s in cls.FIELDS for p in (s.parts if isinstance(s, _Group) else (s,)))
+        cls._GET = operator.attrgetter("run", *(leaf.path for leaf in cls.LEAVES))
+        setattr(cls, "encode", _encoder(cls.TYPE, cls.LEAVES))  # noqa: B010 (mypy: not a method assignment)
+        fields = "".join(f"    {spec.key}\n        {spec.doc}\n" for spec in cls.FIELDS)
+        cls.__doc__ = f"{cls.__doc__ or ''}{_FIELDS_HEADING}{fields}"
+
+
+class _Message(_Declared):
+    """Base of the messages: the envelope, validation, equality comparing arrays, encode() and decoding."""
+
     run: str
+
+    def __post_init__(self) -> None:
+        values = self.__dict__
+        values["run"] = validate_run(self.run)
+        dims: Dims = {}
+        for spec in self.FIELDS:
+            try:
+                values[spec.key] = spec.check(values[spec.key], dims, None)
+            except (ValueError, TypeError) as exc:
+                raise _retyped(exc, f"{self.TYPE}.{spec.key}: {exc}") from None
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
             return NotImplemented
-        for f in dataclasses.fields(cast(Any, self)):
-            a, b = getattr(self, f.name), getattr(other, f.name)
-            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-                if not (isinstance(a, np.ndarray) and isinstance(b, np.ndarray)) or not np.array_equal(a, b):
-                    return False
-            elif a != b:
-                return False
-        return True
+        return all(_equal(a, b) for a, b in zip(self._GET(self), self._GET(other), strict=True))
 
-    def _set(self, name: str, value: object) -> None:
-        object.__setattr__(self, name, value)
-
-    def _check_run(self) -> None:
-        self._set("run", validate_run(self.run))
-
-    def _wire(self) -> dict[str, Any]:  # pragma: no cover - every subclass overrides
+    def encode(self) -> bytes:
+        """The msgpack bytes of this message (the layout is ``SCHEMA.md``); each class compiles its own."""
         raise NotImplementedError
 
     @classmethod
-    def _read(cls, r: _Reader, run: str) -> _Message:  # pragma: no cover - every subclass overrides
-        raise NotImplementedError
+    def _from_wire(cls, wire: dict[str, Any], limits: Limits | None) -> Any:
+        """The message of a map whose envelope is checked: each leaf read and checked once, no constructor."""
+        msg = object.__new__(cls)
+        values = msg.__dict__
+        values["run"] = wire["run"]
+        dims: Dims = {}
+        for leaf in cls.LEAVES:
+            raw = wire.get(leaf.key, _REQUIRED)
+            if raw is _REQUIRED:
+                raise DecodeError(f"{cls.TYPE}.{leaf.key}: missing field")
+            try:
+                values[leaf.key] = leaf.read(raw, dims, limits)
+            except _Unfit as exc:
+                raise DecodeError(f"{cls.TYPE}.{leaf.key}: {exc}", "limits") from None
+            except (ValueError, TypeError) as exc:
+                raise DecodeError(f"{cls.TYPE}.{leaf.key}: {exc}") from None
+        if len(wire) != 3 + len(cls.LEAVES):
+            extra = sorted(set(wire) - {"v", "type", "run"} - {leaf.key for leaf in cls.LEAVES})
+            raise DecodeError(f"{cls.TYPE}: unknown field(s) {extra}")
+        for spec in cls.FIELDS:  # a group's parts were read as leaves: its trusted constructor joins them
+            if isinstance(spec, _Group):
+                values[spec.key] = spec.make(*(values.pop(part.key) for part in spec.parts))
+        return msg
 
-    def _check_limits(self, limits: Limits) -> None:
-        """Raise DecodeError if the message does not fit the scenario (default: nothing to check)."""
 
-    def encode(self) -> bytes:
-        """The msgpack bytes of this message (see the module docstring for the schema)."""
-        body: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.TYPE, "run": self.run}
-        body.update(self._wire())
-        return cast(bytes, msgpack.packb(body, use_bin_type=True))
-
-
-@dataclass(frozen=True, eq=False)
 class Tick(_Message):
-    """World -> all, every control step k: the lockstep clock and the true positions.
+    """World -> all, every step whose commands are not yet in: the lockstep clock and the true positions.
 
     Perfect-information agents (scenarios without ``[estimation]``) control on ``x`` and ``u``; estimating
     agents use only ``k``/``t`` and the reference. The same schema is published on ``world/truth``.
-
-    Parameters
-    ----------
-    k
-        Control step index (t = k dt).
-    t
-        Simulated time in s.
-    x, u
-        True evader (M, 2) and herder (N, 2) positions in m.
-    x_ref, xdot_ref
-        Evader reference positions (M, 2) in m and their velocities (M, 2) in m/s at time t.
     """
 
     TYPE: ClassVar[str] = "tick"
-    run: str
-    k: int
-    t: float
-    x: FloatArray
-    u: FloatArray
-    x_ref: FloatArray
-    xdot_ref: FloatArray
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("k", _int("k", self.k))
-        self._set("t", _float("t", self.t, lo=0.0))
-        self._set("x", _float_array("x", self.x, (None, 2)))
-        self._set("u", _float_array("u", self.u, (None, 2)))
-        m = self.x.shape[0]
-        self._set("x_ref", _float_array("x_ref", self.x_ref, (m, 2)))
-        self._set("xdot_ref", _float_array("xdot_ref", self.xdot_ref, (m, 2)))
-
-    def _wire(self) -> dict[str, Any]:
-        return {
-            "k": self.k,
-            "t": self.t,
-            "x": _pack_array(self.x, _F8),
-            "u": _pack_array(self.u, _F8),
-            "x_ref": _pack_array(self.x_ref, _F8),
-            "xdot_ref": _pack_array(self.xdot_ref, _F8),
-        }
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> Tick:
-        return cls(
-            run=run,
-            k=r.int_("k"),
-            t=r.float_("t"),
-            x=r.array("x", _F8, 2),
-            u=r.array("u", _F8, 2),
-            x_ref=r.array("x_ref", _F8, 2),
-            xdot_ref=r.array("xdot_ref", _F8, 2),
-        )
-
-    def _check_limits(self, limits: Limits) -> None:
-        _rows(self.TYPE, "x", self.x, limits.evaders, "M evaders")
-        _rows(self.TYPE, "u", self.u, limits.herders, "N herders")
+    k: int = uint("control step index (t = k dt)")
+    t: float = real("simulated time, s", ge=0)
+    x: FloatArray = f64(("M", 2), "true evader positions, m")
+    u: FloatArray = f64(("N", 2), "true herder positions, m")
+    x_ref: FloatArray = f64(("M", 2), "evader reference positions at t, m")
+    xdot_ref: FloatArray = f64(("M", 2), "their velocities, m/s")
 
 
-@dataclass(frozen=True, eq=False)
 class Measurement(_Message):
-    """World -> herder i: the noisy positions of the entities within its sensing radius at step k.
-
-    Parameters
-    ----------
-    k
-        Control step of the measurement.
-    herder
-        The measuring herder i.
-    indices
-        (n,) entity indices into ξ's entity list: evader j is j, herder j is M + j. Unique.
-    z
-        (n, 2) measured positions in m, row r of entity ``indices[r]``.
-    R
-        Noise variance per coordinate in m² (R_i = R I).
-    """
+    """World -> herder i: the noisy positions of the entities within its sensing radius at step k."""
 
     TYPE: ClassVar[str] = "meas"
-    run: str
-    k: int
-    herder: int
-    indices: IntArray
-    z: FloatArray
-    R: float
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("k", _int("k", self.k))
-        self._set("herder", _int("herder", self.herder, hi=MAX_ENTITIES))
-        self._set("indices", _index_array("indices", self.indices))
-        self._set("z", _float_array("z", self.z, (self.indices.shape[0], 2)))
-        self._set("R", _float("R", self.R, positive=True))
-
-    def _wire(self) -> dict[str, Any]:
-        return {
-            "k": self.k,
-            "herder": self.herder,
-            "indices": _pack_array(self.indices, _I8),
-            "z": _pack_array(self.z, _F8),
-            "R": self.R,
-        }
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> Measurement:
-        return cls(
-            run=run,
-            k=r.int_("k"),
-            herder=r.int_("herder", hi=MAX_ENTITIES),
-            indices=r.array("indices", _I8, 1),
-            z=r.array("z", _F8, 2),
-            R=r.float_("R"),
-        )
-
-    def _check_limits(self, limits: Limits) -> None:
-        _limit(self.TYPE, "herder", self.herder, limits.herders, "N herders")
-        if self.indices.size and int(self.indices.max()) >= limits.entities:
-            raise DecodeError(
-                f"{self.TYPE}.indices: entity index {int(self.indices.max())} out of range "
-                f"[0, {limits.entities}) (M + N entities)"
-            )
+    k: int = uint("control step of the measurement")
+    herder: int = uint("the measuring herder i", below="N")
+    indices: IntArray = i64(("n",), "entity indices: evader j is j, herder j is M + j", below="M+N")
+    z: FloatArray = f64(("n", 2), "measured positions, m, row r of entity `indices[r]`")
+    R: float = real("noise variance per coordinate, m² (R_i = R I)", gt=0)
 
 
-@dataclass(frozen=True, eq=False)
-class InfoPair(_Message):
-    """Herder i -> all, every communication round: its information pair (co-dkf.md §3, step 2).
-
-    Parameters
-    ----------
-    round
-        Communication round number (0, 1, ...).
-    herder
-        The sender i.
-    k
-        The control step of the round.
-    position
-        (2,) the sender's own position estimate in m (neighbours keep it if within d_c).
-    c, C
-        Local measurement information c_i = H_iᵀ R_i⁻¹ z_i (d,) and C_i = H_iᵀ R_i⁻¹ H_i (d, d), PSD.
-    s, S
-        Prior information s̄_i = P̄_i⁻¹ ξ̄_i (d,) and S̄_i = P̄_i⁻¹ (d, d), positive definite.
-    """
+class Info(_Message):
+    """Herder i -> all, every communication round: its information pair (co-dkf.md §3, step 2)."""
 
     TYPE: ClassVar[str] = "info"
-    run: str
-    round: int
-    herder: int
-    k: int
-    position: FloatArray
-    c: FloatArray
-    C: FloatArray
-    s: FloatArray
-    S: FloatArray
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("round", _int("round", self.round))
-        self._set("herder", _int("herder", self.herder, hi=MAX_ENTITIES))
-        self._set("k", _int("k", self.k))
-        self._set("position", _float_array("position", self.position, (2,)))
-        self._set("c", _float_array("c", self.c, (None,)))
-        d = self.c.shape[0]
-        _check_state_dim(d)
-        self._set("C", _sym_matrix("C", self.C, d, definite=False))
-        self._set("s", _float_array("s", self.s, (d,)))
-        self._set("S", _sym_matrix("S", self.S, d, definite=True))
+    round: int = uint("communication round number")
+    herder: int = uint("the sender i", below="N")
+    k: int = uint("the control step of the round")
+    position: FloatArray = f64((2,), "the sender's own position estimate, m (kept by neighbours within d_c)")
+    pair: InfoPair = group(
+        InfoPair,
+        InfoPair.trusted,
+        "the information pair (c, C, s, S), flat on the wire",
+        c=f64(("D",), "local measurement information c = Hᵀ R⁻¹ z"),
+        C=sym("D", "C = Hᵀ R⁻¹ H", definite=False),
+        s=f64(("D",), "prior information s = P̄⁻¹ ξ̄"),
+        S=sym("D", "S = P̄⁻¹", definite=True),
+    )
 
     @property
     def d(self) -> int:
         """The state dimension 2M + 2N."""
-        return int(self.c.shape[0])
-
-    def _wire(self) -> dict[str, Any]:
-        return {
-            "round": self.round,
-            "herder": self.herder,
-            "k": self.k,
-            "position": _pack_array(self.position, _F8),
-            "c": _pack_array(self.c, _F8),
-            "C": _pack_sym(self.C),
-            "s": _pack_array(self.s, _F8),
-            "S": _pack_sym(self.S),
-        }
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> InfoPair:
-        # The hot path of every round (each herder decodes every pair, the world too): the reader has made
-        # read-only float64 arrays and exactly symmetric matrices, so only what they cannot guarantee is
-        # checked here — the same checks, in the same order and words, as the constructor.
-        msg = object.__new__(cls)
-        msg._set("run", run)
-        msg._set("round", r.int_("round"))
-        msg._set("herder", r.int_("herder", hi=MAX_ENTITIES))
-        msg._set("k", r.int_("k"))
-        position = r.array("position", _F8, 1)
-        _check_shape("position", position, (2,))
-        _check_finite("position", position)
-        c = r.array("c", _F8, 1)
-        _check_finite("c", c)
-        d = c.shape[0]
-        _check_state_dim(d)
-        C = r.sym("C")
-        _check_shape("C", C, (d, d))
-        _check_finite("C", C)
-        _check_definite("C", C, definite=False)
-        s = r.array("s", _F8, 1)
-        _check_shape("s", s, (d,))
-        _check_finite("s", s)
-        S = r.sym("S")
-        _check_shape("S", S, (d, d))
-        _check_finite("S", S)
-        _check_definite("S", S, definite=True)
-        for name, value in (("position", position), ("c", c), ("C", C), ("s", s), ("S", S)):
-            msg._set(name, value)
-        return msg
-
-    def _check_limits(self, limits: Limits) -> None:
-        _limit(self.TYPE, "herder", self.herder, limits.herders, "N herders")
-        if self.d != limits.d:
-            raise DecodeError(
-                f"{self.TYPE}.c: state dimension {self.d}, the scenario has d = 2M + 2N = {limits.d}"
-            )
+        return int(self.pair.c.shape[0])
 
 
-@dataclass(frozen=True, eq=False)
+_EMPTY_PLAN: Final = _frozen(np.zeros((0, 2)))
+"""The plan of a command that covers its own step only (shared, read-only)."""
+
+
 class Command(_Message):
-    """Herder i -> world: the velocity u̇_i (m/s, (2,)) to apply at control step k, and its plan after k.
+    """Herder i -> world: the velocity u̇_i to apply at control step k, and its plan after k.
 
-    ``plan`` (h, 2) holds the commands for steps k+1 … k+h, computed ahead by the herder (h = 0: none). An
-    estimating herder learns nothing new between two communication rounds — its commands there follow from
+    An estimating herder learns nothing new between two communication rounds — its commands there follow from
     its estimate and its own prediction alone — so it sends the whole stretch to the next round at once, and
     the world applies each row at its step. A later command overrides an earlier one for the same step.
     """
 
     TYPE: ClassVar[str] = "cmd"
-    run: str
-    k: int
-    herder: int
-    udot: FloatArray
-    plan: FloatArray = dataclasses.field(default_factory=lambda: _EMPTY_PLAN)
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("k", _int("k", self.k))
-        self._set("herder", _int("herder", self.herder, hi=MAX_ENTITIES))
-        self._set("udot", _float_array("udot", self.udot, (2,)))
-        if self.plan is not _EMPTY_PLAN:
-            self._set("plan", _float_array("plan", self.plan, (None, 2)))
+    k: int = uint("the control step of `udot`")
+    herder: int = uint("the commanded herder i", below="N")
+    udot: FloatArray = f64((2,), "velocity command for step k, m/s")
+    plan: FloatArray = f64(("h", 2), "the commands for steps k+1 … k+h (h ≥ 0), m/s", default=_EMPTY_PLAN)
 
     @property
     def steps(self) -> int:
         """How many control steps this command covers (1 + the plan's length)."""
         return 1 + int(self.plan.shape[0])
 
-    def _wire(self) -> dict[str, Any]:
-        return {
-            "k": self.k,
-            "herder": self.herder,
-            "udot": _pack_array(self.udot, _F8),
-            "plan": _pack_array(self.plan, _F8),
-        }
 
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> Command:
-        return cls(
-            run=run,
-            k=r.int_("k"),
-            herder=r.int_("herder", hi=MAX_ENTITIES),
-            udot=r.array("udot", _F8, 1),
-            plan=r.array("plan", _F8, 2),
-        )
-
-    def _check_limits(self, limits: Limits) -> None:
-        _limit(self.TYPE, "herder", self.herder, limits.herders, "N herders")
-
-
-@dataclass(frozen=True, eq=False)
 class HerderStatus(_Message):
-    """Herder i -> monitors: a summary of its estimate after step k.
-
-    Parameters
-    ----------
-    x_hat, u_hat
-        (M, 2) estimated evader and (N, 2) herder positions in m.
-    trace_P
-        Trace of the estimate covariance in m² (>= 0; 0 for perfect-information agents).
-    lam
-        (n,) fusion weights λ of the last round, aligned with ``neighbours``.
-    neighbours
-        The herder ids of the last fusion set J_i (including i), in the order of ``lam``; empty if no fusion.
-    gap
-        Optimality gap certificate of the last fusion (co-dkf.md §4).
-    solve_ms
-        Wall time of the last fusion solve in ms (>= 0).
-    rejected
-        Messages this herder rejected so far (>= 0).
-    nees
-        NEES eᵀP⁻¹e of the whole estimate at a round tick, against the truth of the tick (instrumentation for
-        the verdict; the estimator never sees the truth), or None (no round at k, or no estimator).
-    missed_rounds
-        Rounds so far in which a live herder's information pair did not arrive before the deadline (>= 0).
-    gossip_age_ms
-        Age of the oldest information pair fused in the last round, from its round's tick (ms, >= 0).
-    host
-        The name of the machine the herder runs on (for monitors; may be empty).
-    """
+    """Herder i -> monitors: a summary of its estimate after step k."""
 
     TYPE: ClassVar[str] = "herder_status"
-    run: str
-    k: int
-    herder: int
-    x_hat: FloatArray
-    u_hat: FloatArray
-    trace_P: float
-    lam: FloatArray
-    neighbours: Sequence[int]
-    gap: float
-    solve_ms: float
-    rejected: int
-    nees: float | None = None
-    missed_rounds: int = 0
-    gossip_age_ms: float = 0.0
-    host: str = ""
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("k", _int("k", self.k))
-        self._set("herder", _int("herder", self.herder, hi=MAX_ENTITIES))
-        if self.nees is not None:
-            self._set("nees", _float("nees", self.nees, lo=0.0))
-        self._set("missed_rounds", _int("missed_rounds", self.missed_rounds))
-        self._set("gossip_age_ms", _float("gossip_age_ms", self.gossip_age_ms, lo=0.0))
-        self._set("host", _str("host", self.host))
-        self._set("x_hat", _float_array("x_hat", self.x_hat, (None, 2)))
-        self._set("u_hat", _float_array("u_hat", self.u_hat, (None, 2)))
-        self._set("trace_P", _float("trace_P", self.trace_P, lo=0.0))
-        self._set("lam", _float_array("lam", self.lam, (None,)))
-        self._set("neighbours", _ids("neighbours", self.neighbours))
-        if len(self.neighbours) != self.lam.shape[0]:
-            raise ValueError(
-                f"lam has {self.lam.shape[0]} weights but neighbours has {len(self.neighbours)} ids; "
-                "they must be aligned"
-            )
-        self._set("gap", _float("gap", self.gap))
-        self._set("solve_ms", _float("solve_ms", self.solve_ms, lo=0.0))
-        self._set("rejected", _int("rejected", self.rejected))
-
-    def _wire(self) -> dict[str, Any]:
-        return {
-            "k": self.k,
-            "herder": self.herder,
-            "x_hat": _pack_array(self.x_hat, _F8),
-            "u_hat": _pack_array(self.u_hat, _F8),
-            "trace_P": self.trace_P,
-            "lam": _pack_array(self.lam, _F8),
-            "neighbours": list(self.neighbours),
-            "gap": self.gap,
-            "solve_ms": self.solve_ms,
-            "rejected": self.rejected,
-            "nees": self.nees,
-            "missed_rounds": self.missed_rounds,
-            "gossip_age_ms": self.gossip_age_ms,
-            "host": self.host,
-        }
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> HerderStatus:
-        return cls(
-            run=run,
-            k=r.int_("k"),
-            herder=r.int_("herder", hi=MAX_ENTITIES),
-            x_hat=r.array("x_hat", _F8, 2),
-            u_hat=r.array("u_hat", _F8, 2),
-            trace_P=r.float_("trace_P"),
-            lam=r.array("lam", _F8, 1),
-            neighbours=r.int_list("neighbours"),
-            gap=r.float_("gap"),
-            solve_ms=r.float_("solve_ms"),
-            rejected=r.int_("rejected"),
-            nees=None if r.raw("nees") is None else r.float_("nees"),
-            missed_rounds=r.int_("missed_rounds"),
-            gossip_age_ms=r.float_("gossip_age_ms"),
-            host=r.str_("host"),
-        )
-
-    def _check_limits(self, limits: Limits) -> None:
-        _limit(self.TYPE, "herder", self.herder, limits.herders, "N herders")
-        _rows(self.TYPE, "x_hat", self.x_hat, limits.evaders, "M evaders")
-        _rows(self.TYPE, "u_hat", self.u_hat, limits.herders, "N herders")
-        for j in self.neighbours:
-            _limit(self.TYPE, "neighbours", j, limits.herders, "N herders")
+    k: int = uint("control step of the estimate")
+    herder: int = uint("the reporting herder i", below="N")
+    x_hat: FloatArray = f64(("M", 2), "estimated evader positions, m")
+    u_hat: FloatArray = f64(("N", 2), "estimated herder positions, m")
+    trace_P: float = real("trace of the estimate covariance, m² (0 for perfect-information agents)", ge=0)
+    lam: FloatArray = f64(("n",), "fusion weights λ of the last round, aligned with `neighbours`")
+    neighbours: Sequence[int] = ids("the last fusion set J_i (with i), in the order of `lam`", length="n")
+    gap: float = real("optimality gap certificate of the last fusion (co-dkf.md §4)")
+    solve_ms: float = real("wall time of the last fusion solve, ms", ge=0)
+    rejected: int = uint("messages this herder rejected so far")
+    nees: float | None = real(
+        "NEES eᵀP⁻¹e against the tick's truth at round ticks (instrumentation for the verdict), else nil",
+        ge=0,
+        nullable=True,
+        default=None,
+    )
+    missed_rounds: int = uint("rounds whose pairs did not all arrive before the deadline", default=0)
+    gossip_age_ms: float = real("age of the oldest pair fused last round, from its tick, ms", ge=0, default=0)
+    host: str = text("the machine the herder runs on (may be empty)", default="")
 
 
-@dataclass(frozen=True, eq=False)
 class WorldStatus(_Message):
     """World -> monitors: its state at step k, with free-form numeric or text details (e.g. metrics)."""
 
     TYPE: ClassVar[str] = "world_status"
-    run: str
-    k: int
-    t: float
-    state: WorldState
-    detail: Mapping[str, DetailValue] = dataclasses.field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("k", _int("k", self.k))
-        self._set("t", _float("t", self.t, lo=0.0))
-        self._set("state", _str("state", self.state, choices=WORLD_STATES))
-        self._set("detail", _detail("detail", self.detail))
-
-    def _wire(self) -> dict[str, Any]:
-        return {"k": self.k, "t": self.t, "state": self.state, "detail": dict(self.detail)}
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> WorldStatus:
-        return cls(
-            run=run,
-            k=r.int_("k"),
-            t=r.float_("t"),
-            state=cast(WorldState, r.str_("state")),
-            detail=r.map_("detail"),
-        )
+    k: int = uint("control step")
+    t: float = real("simulated time, s", ge=0)
+    state: WorldState = text("the world's state", choices=WORLD_STATES)
+    detail: Mapping[str, DetailValue] = detail("free-form details (e.g. metrics)", default={})
 
 
-@dataclass(frozen=True, eq=False)
 class Start(_Message):
-    """CLI -> all: start the run in ``mode`` at wall time ``t0`` (Unix s) with these herders."""
+    """CLI -> all: start the run in ``mode`` at wall time ``t0`` with these herders."""
 
     TYPE: ClassVar[str] = "start"
-    run: str
-    mode: RunMode
-    t0: float
-    herders: Sequence[int]
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("mode", _str("mode", self.mode, choices=RUN_MODES))
-        self._set("t0", _float("t0", self.t0, lo=0.0))
-        self._set("herders", _ids("herders", self.herders))
-        if not self.herders:
-            raise ValueError("herders must list at least one herder id")
-
-    def _wire(self) -> dict[str, Any]:
-        return {"mode": self.mode, "t0": self.t0, "herders": list(self.herders)}
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> Start:
-        return cls(
-            run=run, mode=cast(RunMode, r.str_("mode")), t0=r.float_("t0"), herders=r.int_list("herders")
-        )
-
-    def _check_limits(self, limits: Limits) -> None:
-        for j in self.herders:
-            _limit(self.TYPE, "herders", j, limits.herders, "N herders")
+    mode: RunMode = text(
+        "the stepping mode: a registered name (`lockstep`, `realtime`, …)", pattern=MODE_PATTERN
+    )
+    t0: float = real("wall-clock Unix time of the start, s", ge=0)
+    herders: Sequence[int] = ids("the herders of the run", min_len=1)
 
 
-@dataclass(frozen=True, eq=False)
 class Stop(_Message):
-    """CLI (or world) -> all: stop the run; ``reason`` is for humans."""
+    """CLI (or world) -> all: stop the run."""
 
     TYPE: ClassVar[str] = "stop"
-    run: str
-    reason: str
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("reason", _str("reason", self.reason))
-
-    def _wire(self) -> dict[str, Any]:
-        return {"reason": self.reason}
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> Stop:
-        return cls(run=run, reason=r.str_("reason"))
+    reason: str = text("why, for humans")
 
 
-@dataclass(frozen=True, eq=False)
 class ScenarioDoc(_Message):
     """World -> querier: the scenario TOML, the reply of the ``world/scenario`` queryable."""
 
     TYPE: ClassVar[str] = "scenario"
-    run: str
-    toml: str
-
-    def __post_init__(self) -> None:
-        self._check_run()
-        self._set("toml", _str("toml", self.toml, max_len=MAX_TOML_CHARS))
-
-    def _wire(self) -> dict[str, Any]:
-        return {"toml": self.toml}
-
-    @classmethod
-    def _read(cls, r: _Reader, run: str) -> ScenarioDoc:
-        return cls(run=run, toml=r.str_("toml"))
+    toml: str = text("the scenario file", max_len=MAX_TOML_CHARS)
 
 
 Message: TypeAlias = (
-    Tick | Measurement | InfoPair | Command | HerderStatus | WorldStatus | Start | Stop | ScenarioDoc
+    Tick | Measurement | Info | Command | HerderStatus | WorldStatus | Start | Stop | ScenarioDoc
 )
 MESSAGE_TYPES: Final[Mapping[str, type[Message]]] = {
-    cls.TYPE: cls
-    for cls in (Tick, Measurement, InfoPair, Command, HerderStatus, WorldStatus, Start, Stop, ScenarioDoc)
+    c.TYPE: c for c in (Tick, Measurement, Info, Command, HerderStatus, WorldStatus, Start, Stop, ScenarioDoc)
 }
 
 _M = TypeVar("_M", bound=_Message)
 
 
+# ---------------------------------------------------------------------------------------------------------
+# Decoding
+# ---------------------------------------------------------------------------------------------------------
 def _unique_map(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     out = dict(pairs)
     if len(out) != len(pairs):
@@ -1020,23 +843,41 @@ def _unique_map(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
 
 def _unpack(payload: object) -> dict[str, Any]:
     if not isinstance(payload, bytes | bytearray | memoryview):
-        raise DecodeError(f"payload must be bytes, got {type(payload).__name__}")
+        raise DecodeError(f"payload must be bytes, got {type(payload).__name__}", "payload")
     size = payload.nbytes if isinstance(payload, memoryview) else len(payload)
     if size == 0:
-        raise DecodeError("empty payload")
+        raise DecodeError("empty payload", "payload")
     if size > MAX_PAYLOAD_BYTES:
-        raise DecodeError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}")
+        raise DecodeError(f"payload of {size} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}", "payload")
     try:
-        obj = msgpack.unpackb(
-            payload, raw=False, strict_map_key=True, use_list=True, object_pairs_hook=_unique_map
-        )
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, object_pairs_hook=_unique_map)
     # The one boundary with an untrusted third-party parser: it documents that "other exceptions can be
     # raised during unpacking", so everything it raises becomes a DecodeError here.
     except Exception as exc:
-        raise DecodeError(f"not valid msgpack: {type(exc).__name__}: {exc}") from None
+        raise DecodeError(f"not valid msgpack: {type(exc).__name__}: {exc}", "payload") from None
     if not isinstance(obj, dict):
-        raise DecodeError(f"not a msgpack map (top level is {type(obj).__name__})")
+        raise DecodeError(f"not a msgpack map (top level is {type(obj).__name__})", "payload")
     return obj
+
+
+def _envelope(wire: dict[str, Any], run: str, expect: type[_Message] | None) -> type[Message]:
+    """The message class of a decoded map, after checking its version, type and run id."""
+    version = wire.get("v")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise DecodeError(f"missing or non-integer version field 'v' (got {version!r:.40})", "version")
+    if version != SCHEMA_VERSION:
+        speaks = f"this build speaks v={SCHEMA_VERSION}"
+        raise DecodeError(f"unsupported schema version v={version}; {speaks}", "version")
+    type_name = wire.get("type")
+    cls = MESSAGE_TYPES.get(type_name) if isinstance(type_name, str) else None
+    if cls is None:
+        raise DecodeError(f"unknown message type {type_name!r:.40}; known: {sorted(MESSAGE_TYPES)}", "type")
+    if expect is not None and cls is not expect:
+        raise DecodeError(f"expected a {expect.TYPE!r} message, got {type_name!r}", "type")
+    if wire.get("run") != run:
+        got = f"{wire.get('run')!r:.80}"
+        raise DecodeError(f"{type_name}: run id mismatch: message is for run {got}, this is {run!r}", "run")
+    return cls
 
 
 @overload
@@ -1046,7 +887,7 @@ def decode(payload: Payload, *, run: str, expect: None = None, limits: Limits | 
 def decode(
     payload: Payload, *, run: str, expect: type[_Message] | None = None, limits: Limits | None = None
 ) -> _Message:
-    """Decode and validate one message; raise :class:`DecodeError` saying what is wrong.
+    """Decode and validate one message; raise :class:`DecodeError` saying what is wrong and why (``reason``).
 
     Parameters
     ----------
@@ -1055,7 +896,7 @@ def decode(
     run
         The run id the receiver belongs to; a message of another run is rejected.
     expect
-        The message class the key carries (e.g. :class:`InfoPair` on ``herder/*/info``); another type is
+        The message class the key carries (e.g. :class:`Info` on ``herder/*/info``); another type is
         rejected. ``None`` accepts any known type (monitors).
     limits
         The scenario's sizes; without them only internal consistency is checked.
@@ -1063,46 +904,13 @@ def decode(
     Raises
     ------
     DecodeError
-        For every defect: not msgpack, not a map, unknown version or type, wrong run, missing, unknown or
-        ill-typed field, wrong dtype or shape, a non-finite value, an out-of-range integer, oversize payload.
+        For every defect; its ``reason`` is one of :data:`REJECT_REASONS` (``payload``, ``version``,
+        ``type``, ``run``, ``field``, ``limits``).
     """
     validate_run(run)
-    fields = _unpack(payload)
-    version = fields.get("v")
-    if isinstance(version, bool) or not isinstance(version, int):
-        raise DecodeError(f"missing or non-integer version field 'v' (got {version!r})")
-    if version != SCHEMA_VERSION:
-        raise DecodeError(f"unsupported schema version v={version}; this build speaks v={SCHEMA_VERSION}")
-    type_name = fields.get("type")
-    if not isinstance(type_name, str) or type_name not in MESSAGE_TYPES:
-        raise DecodeError(f"unknown message type {type_name!r}; known: {sorted(MESSAGE_TYPES)}")
-    cls = MESSAGE_TYPES[type_name]
-    if expect is not None and cls is not expect:
-        raise DecodeError(f"expected a {expect.TYPE!r} message, got {type_name!r}")
-    sender_run = fields.get("run")
-    if sender_run != run:
-        raise DecodeError(f"{type_name}: run id mismatch: message is for run {sender_run!r}, this is {run!r}")
-    reader = _Reader(type_name, fields)
-    try:
-        msg = cls._read(reader, run)
-    except DecodeError:
-        raise
-    except (ValueError, TypeError) as exc:
-        raise DecodeError(f"{type_name}: {exc}") from None
-    reader.finish()
-    if limits is not None:
-        msg._check_limits(limits)
+    wire = _unpack(payload)
+    msg: _Message = _envelope(wire, run, expect)._from_wire(wire, limits)
     return msg
-
-
-def _jsonable(value: object) -> object:
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, tuple):
-        return list(value)
-    if isinstance(value, Mapping):
-        return dict(value)
-    return value
 
 
 def to_jsonable(msg: Message) -> dict[str, Any]:
@@ -1110,7 +918,75 @@ def to_jsonable(msg: Message) -> dict[str, Any]:
 
     Used by ``cic-swarm echo``; the keys are the wire field names plus the envelope ``v``, ``type``, ``run``.
     """
-    out: dict[str, Any] = {"v": SCHEMA_VERSION, "type": msg.TYPE}
-    for f in dataclasses.fields(msg):
-        out[f.name] = _jsonable(getattr(msg, f.name))
+    values = msg._GET(msg)
+    return {"v": SCHEMA_VERSION, "type": msg.TYPE, "run": values[0]} | {
+        leaf.key: _jsonable(value) for leaf, value in zip(msg.LEAVES, values[1:], strict=True)
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# SCHEMA.md: prose written by hand around blocks generated from the declarations
+# ---------------------------------------------------------------------------------------------------------
+SCHEMA_PATH: Final = Path(__file__).with_name("SCHEMA.md")
+_BLOCK: Final = re.compile(r"(<!-- generated: (\w+)[^\n]*-->\n).*?(<!-- end generated -->)", re.DOTALL)
+
+
+def _message_table(cls: type[Message]) -> str:
+    prose = (cls.__doc__ or "").split(_FIELDS_HEADING)[0].replace("``", "`").split("\n\n")
+    summary = "\n\n".join(" ".join(paragraph.split()) for paragraph in prose)
+    rows = "".join(f"| `{leaf.key}` | {leaf.wire} | {leaf.rule} | {leaf.doc} |\n" for leaf in cls.LEAVES)
+    head = "| field | type | rule | meaning |\n|---|---|---|---|\n"
+    return f"### `{cls.TYPE}` ({cls.__name__})\n\n{summary}\n\n{head}{rows}"
+
+
+def _blocks() -> dict[str, str]:
+    limits = [
+        ("payload", f"at most {MAX_PAYLOAD_BYTES // 2**20} MiB ({MAX_PAYLOAD_BYTES} bytes)"),
+        ("*int*", "a msgpack integer in [0, 2⁵³) unless its rule says otherwise"),
+        ("*float*", "a msgpack float64 (an integer is accepted), finite; nil only where its rule says so"),
+        ("*str*", f"UTF-8 text of at most {MAX_SHORT_STR} characters unless its rule says otherwise"),
+        ("array", f"every dimension (and the length of every list) at most {MAX_DIM}"),
+    ]
+    reasons = "".join(f"| `{r}` | {REASON_MEANINGS[r]} |\n" for r in REJECT_REASONS)
+    return {
+        "limits": "| what | rule |\n|---|---|\n" + "".join(f"| {what} | {rule} |\n" for what, rule in limits),
+        "messages": "\n".join(map(_message_table, MESSAGE_TYPES.values())),
+        "reasons": f"| `reason` | the payload… |\n|---|---|\n{reasons}",
+    }
+
+
+def schema_markdown(document: str | None = None) -> str:
+    """``SCHEMA.md`` (or ``document``) with each generated block rewritten from the declarations.
+
+    The prose is written by hand in the file; a block, from ``<!-- generated: NAME -->`` to
+    ``<!-- end generated -->``, is generated: ``limits``, ``messages`` (a table per type) and ``reasons``.
+    """
+    text = SCHEMA_PATH.read_text(encoding="utf-8") if document is None else document
+    blocks, found = _blocks(), []
+
+    def fill(m: re.Match[str]) -> str:
+        found.append(m[2])
+        return m[1] + blocks.get(m[2], "") + m[3]
+
+    out = _BLOCK.sub(fill, text)
+    if sorted(found) != sorted(blocks):
+        raise ValueError(f"SCHEMA.md must hold each generated block {sorted(blocks)} once, found {found}")
     return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m cic_swarm.transport.messages --schema [--write]``: print SCHEMA.md regenerated, or write it."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args not in (["--schema"], ["--schema", "--write"]):
+        print("usage: python -m cic_swarm.transport.messages --schema [--write]", file=sys.stderr)
+        return 2
+    text = schema_markdown()
+    if args[1:]:
+        SCHEMA_PATH.write_text(text, encoding="utf-8")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from cic_swarm.core.kalman import InfoPair
 from cic_swarm.transport import messages as wire
 
 HERE = Path(__file__).resolve().parent
@@ -54,8 +55,8 @@ def _info(m: int, n: int, *, measured: bool) -> wire.Message:
     )
 
 
-def _make_info(**fields: Any) -> wire.Message:
-    return wire.InfoPair(RUN, **fields)  # type: ignore[attr-defined,no-any-return]
+def _make_info(c: Any, C: Any, s: Any, S: Any, **fields: Any) -> wire.Message:
+    return wire.Info(RUN, pair=InfoPair(c, C, s, S), **fields)
 
 
 def cases() -> dict[str, wire.Message]:

@@ -11,7 +11,7 @@ Keys of a run ``R`` (``i`` is a herder index)::
     cic/@v1/R/world/status         world -> monitors     WorldStatus
     cic/@v1/R/world/scenario       queryable (world)     ScenarioDoc (reply)
     cic/@v1/R/herder/i/meas        world -> i            Measurement
-    cic/@v1/R/herder/i/info        i -> all              InfoPair
+    cic/@v1/R/herder/i/info        i -> all              Info (a core InfoPair and the sender's position)
     cic/@v1/R/herder/i/cmd         i -> world            Command
     cic/@v1/R/herder/i/status      i -> monitors         HerderStatus
     cic/@v1/R/ctl/start            CLI -> all            Start   (congestion control BLOCK)

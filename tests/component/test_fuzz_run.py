@@ -10,11 +10,12 @@ import threading
 import msgpack
 import numpy as np
 
+from cic_swarm.core.kalman import InfoPair
 from cic_swarm.errors import DecodeError
 from cic_swarm.scenario import loads_scenario
 from cic_swarm.transport.bus import InMemoryNetwork
 from cic_swarm.transport.keys import Keys
-from cic_swarm.transport.messages import Command, InfoPair, Limits, Measurement, Start, Stop, Tick, decode
+from cic_swarm.transport.messages import Command, Info, Limits, Measurement, Start, Stop, Tick, decode
 from tests.component.test_lockstep_memory import assert_same_numbers, run_distributed, short
 
 
@@ -34,16 +35,13 @@ def malformed(run: str, M: int, N: int, rng: np.random.Generator) -> list[bytes]
         "meas": Measurement(
             run=run, k=0, herder=0, indices=np.array([0]), z=np.zeros((1, 2)), R=0.07
         ).encode(),
-        "info": InfoPair(
+        "info": Info(
             run=run,
             round=0,
             herder=0,
             k=0,
             position=np.zeros(2),
-            c=np.zeros(d),
-            C=np.eye(d),
-            s=np.zeros(d),
-            S=np.eye(d),
+            pair=InfoPair(c=np.zeros(d), C=np.eye(d), s=np.zeros(d), S=np.eye(d)),
         ).encode(),
         "cmd": Command(run=run, k=0, herder=0, udot=np.zeros(2)).encode(),
         "start": Start(run=run, mode="lockstep", t0=0.0, herders=[0]).encode(),

@@ -22,6 +22,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cic_swarm.core.kalman import InfoPair
 from cic_swarm.errors import ConfigError
 from cic_swarm.transport.bus import (
     Bus,
@@ -34,7 +35,7 @@ from cic_swarm.transport.bus import (
     key_intersects,
 )
 from cic_swarm.transport.keys import Keys
-from cic_swarm.transport.messages import InfoPair, Limits, decode
+from cic_swarm.transport.messages import Info, Limits, decode
 from cic_swarm.transport.zenoh_bus import (
     BusConfig,
     ZenohBus,
@@ -215,15 +216,14 @@ def test_large_message_round_trip(zenoh_pair: tuple[ZenohBus, ZenohBus]) -> None
     d = 2 * (m + n)
     h = rng.normal(size=(3, d))
     g = rng.normal(size=(d, d))
-    info = InfoPair(
-        K.run, 1, 4, 10, rng.normal(size=2), rng.normal(size=d), h.T @ h, rng.normal(size=d), g @ g.T
-    )
+    pair = InfoPair(rng.normal(size=d), h.T @ h, rng.normal(size=d), g @ g.T)
+    info = Info(K.run, 1, 4, 10, rng.normal(size=2), pair)
     sub = b.subscribe(K.herders("info"))
     assert a.wait_matching(K.herder_info(4), DEADLINE_S)
     a.publish(K.herder_info(4), info.encode())
     (key, payload) = recv_n(sub, 1)[0]
     assert key == K.herder_info(4)
-    assert decode(payload, run=K.run, expect=InfoPair, limits=Limits(m, n)) == info
+    assert decode(payload, run=K.run, expect=Info, limits=Limits(m, n)) == info
 
 
 def test_roster_drops_closed_session_within_a_lease() -> None:

@@ -678,7 +678,7 @@ class _Message(_Declared):
             except (ValueError, TypeError) as exc:
                 raise DecodeError(f"{cls.TYPE}.{leaf.key}: {exc}") from None
         if len(wire) != 3 + len(cls.LEAVES):
-            extra = sorted(set(wire) - {"v", "type", "run"} - {leaf.key for leaf in cls.LEAVES})
+            extra = sorted(map(str, set(wire) - {"v", "type", "run"} - {leaf.key for leaf in cls.LEAVES}))
             raise DecodeError(f"{cls.TYPE}: unknown field(s) {extra}")
         for spec in cls.FIELDS:  # a group's parts were read as leaves: its trusted constructor joins them
             if isinstance(spec, _Group):

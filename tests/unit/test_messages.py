@@ -521,6 +521,8 @@ MALFORMED: list[tuple[str, bytes, str, str]] = [
     # fields: presence and types
     ("missing field", _mutated("cmd", _delete("udot")), r"cmd\.udot: missing field", "field"),
     ("unknown field", _mutated("cmd", _set("extra", 1)), r"cmd: unknown field\(s\) \['extra'\]", "field"),
+    ("unknown str and bin keys", msgpack.packb({"v": 1, "type": "stop", "run": RUN, "reason": "", b"a": 1, "b": 2}), r"""stop: unknown field\(s\) \['b', "b'a'"\]""", "field"),
+    ("a bin key for a field", msgpack.packb({"v": 1, "type": "stop", "run": RUN, b"reason": ""}), r"stop\.reason: missing field", "field"),
     ("int field is str", _mutated("cmd", _set("k", "7")), r"cmd\.k: expected an int, got str", "field"),
     ("int field is float", _mutated("cmd", _set("k", 7.0)), r"cmd\.k: expected an int, got float", "field"),
     ("int field is bool", _mutated("cmd", _set("herder", False)), r"cmd\.herder: expected an int, got bool", "field"),

@@ -434,6 +434,14 @@ def test_schema_command(capsys: pytest.CaptureFixture[str]) -> None:
     assert "usage" in capsys.readouterr().err
 
 
+def test_schema_command_writes_the_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    stale = tmp_path / "SCHEMA.md"
+    stale.write_text(SCHEMA_MD.read_text(encoding="utf-8").replace("| `k` | int |", "| `k` | str |"), "utf-8")
+    monkeypatch.setattr(msgs, "SCHEMA_PATH", stale)
+    assert msgs.main(["--schema", "--write"]) == 0
+    assert stale.read_text(encoding="utf-8") == SCHEMA_MD.read_text(encoding="utf-8")
+
+
 def test_docstrings_list_the_declared_fields() -> None:
     assert Tick.__doc__ is not None and "Fields\n    ------\n    k\n" in Tick.__doc__
     assert "the information pair" in (Info.__doc__ or "")

@@ -3,7 +3,8 @@
 A message is a frozen dataclass whose fields are declared by field specs — ``k: int = uint(...)``,
 ``x: FloatArray = f64(("M", 2), ...)``, ``S = sym("D", ..., definite=True)`` — and all else follows from that
 one declaration: the constructor's validation, ``encode()``, :func:`decode`, the checks against the
-scenario's :class:`Limits`, and the tables of ``SCHEMA.md`` (:func:`schema_markdown`).
+scenario's :class:`Limits`, and the tables of ``SCHEMA.md`` (:func:`schema_markdown`;
+``python -m cic_swarm.transport.messages`` rewrites them).
 
 Shapes use symbols. Upper-case ones are the scenario's (``M`` evaders, ``N`` herders, ``D`` = 2M + 2N, even
 and >= 4), checked against :class:`Limits` when :func:`decode` is given them; lower-case ones (``n``, ``h``)
@@ -55,6 +56,7 @@ __all__ = [
     "decode",
     "schema_markdown",
     "to_jsonable",
+    "write_schema",
 ]
 
 SCHEMA_VERSION: Final = 1
@@ -974,19 +976,18 @@ def schema_markdown(document: str | None = None) -> str:
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cic_swarm.transport.messages --schema [--write]``: print SCHEMA.md regenerated, or write it."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    if args not in (["--schema"], ["--schema", "--write"]):
-        print("usage: python -m cic_swarm.transport.messages --schema [--write]", file=sys.stderr)
-        return 2
-    text = schema_markdown()
-    if args[1:]:
-        SCHEMA_PATH.write_text(text, encoding="utf-8")
-    else:
-        sys.stdout.write(text)
-    return 0
+def write_schema(path: Path | None = None) -> bool:
+    """Rewrite the generated blocks of ``SCHEMA.md`` (or of ``path``); whether anything changed.
+
+    ``python -m cic_swarm.transport.messages`` calls it (it takes no arguments and prints nothing).
+    """
+    path = SCHEMA_PATH if path is None else path
+    old = path.read_text(encoding="utf-8")
+    new = schema_markdown(old)
+    if new != old:
+        path.write_text(new, encoding="utf-8")
+    return new != old
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    write_schema()

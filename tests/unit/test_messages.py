@@ -403,9 +403,7 @@ def test_hand_written_payload_decodes() -> None:
 
 def test_schema_md_is_generated_from_the_declarations() -> None:
     text = SCHEMA_MD.read_text(encoding="utf-8")
-    assert text == schema_markdown(), (
-        "SCHEMA.md is stale: python -m cic_swarm.transport.messages --schema --write"
-    )
+    assert text == schema_markdown(), "SCHEMA.md is stale: python -m cic_swarm.transport.messages"
     for name, cls in MESSAGE_TYPES.items():
         table = text.split(f"### `{name}` ({cls.__name__})")[1].split("###")[0]
         for leaf in cls.LEAVES:
@@ -427,19 +425,12 @@ def test_schema_markdown_rewrites_only_its_blocks() -> None:
         schema_markdown(doc + "<!-- generated: nonsense -->\n<!-- end generated -->\n")
 
 
-def test_schema_command(capsys: pytest.CaptureFixture[str]) -> None:
-    assert msgs.main(["--schema"]) == 0
-    assert capsys.readouterr().out == SCHEMA_MD.read_text(encoding="utf-8")
-    assert msgs.main(["--bogus"]) == 2
-    assert "usage" in capsys.readouterr().err
-
-
-def test_schema_command_writes_the_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_write_schema_rewrites_a_stale_file(tmp_path: Path) -> None:
     stale = tmp_path / "SCHEMA.md"
     stale.write_text(SCHEMA_MD.read_text(encoding="utf-8").replace("| `k` | int |", "| `k` | str |"), "utf-8")
-    monkeypatch.setattr(msgs, "SCHEMA_PATH", stale)
-    assert msgs.main(["--schema", "--write"]) == 0
+    assert msgs.write_schema(stale) is True
     assert stale.read_text(encoding="utf-8") == SCHEMA_MD.read_text(encoding="utf-8")
+    assert msgs.write_schema(stale) is False  # up to date: left alone
 
 
 def test_docstrings_list_the_declared_fields() -> None:

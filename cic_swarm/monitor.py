@@ -38,11 +38,15 @@ def _heard(bus: Bus, listen_s: float, clock: Clock) -> dict[tuple[str, str], tup
             if isinstance(msg, WorldStatus):
                 host = msg.detail.get("host")
                 heard[(msg.run, "world")] = (
-                    clock.now(), f"{msg.state} t={msg.t:.1f}s", host if isinstance(host, str) else ""
+                    clock.now(),
+                    f"{msg.state} t={msg.t:.1f}s",
+                    host if isinstance(host, str) else "",
                 )
             elif isinstance(msg, HerderStatus):
                 heard[(msg.run, f"herder/{msg.herder}")] = (
-                    clock.now(), f"k={msg.k} trace(P)={msg.trace_P:.3f}", msg.host
+                    clock.now(),
+                    f"k={msg.k} trace(P)={msg.trace_P:.3f}",
+                    msg.host,
                 )
     return heard
 

@@ -144,9 +144,7 @@ class HerderCore:
             return self._own_fix.copy()
         return prior.xi[2 * self.M + 2 * self.i : 2 * self.M + 2 * self.i + 2].copy()
 
-    def info_pair(
-        self, indices: NDArray[np.int_], z: Array, prior: EstimateState | None = None
-    ) -> InfoPair:
+    def info_pair(self, indices: NDArray[np.int_], z: Array, prior: EstimateState | None = None) -> InfoPair:
         """(c, C, s̄, S̄) for this round from the prior (default: the estimate now) and the world's
         measurement (indices (n,), z (n, 2))."""
         prior = self.est if prior is None else prior

@@ -92,7 +92,9 @@ class Agent:
         self, config: AgentConfig, scenario: Scenario, endpoint: Endpoint, *, core: HerderCore | None = None
     ) -> None:
         if not 0 <= config.herder < scenario.N:
-            raise RunError(f"herder id {config.herder} is out of range: the scenario has {scenario.N} herders")
+            raise RunError(
+                f"herder id {config.herder} is out of range: the scenario has {scenario.N} herders"
+            )
         self.cfg = config
         self.sc = scenario
         self.ep = endpoint
@@ -101,7 +103,9 @@ class Agent:
         self.i = config.herder
         self.core = core if core is not None else HerderCore(scenario, self.i)
         self.K, self.dt = scenario.steps, scenario.dt_s
-        self.round_every = 0 if scenario.estimation is None else round(scenario.estimation.comm_period_s / self.dt)
+        self.round_every = (
+            0 if scenario.estimation is None else round(scenario.estimation.comm_period_s / self.dt)
+        )
         endpoint.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.ignore(self.keys.herder_info(self.i))  # the own pair comes back (Zenoh delivers locally)
         self.host = socket.gethostname()[:64]
@@ -138,7 +142,11 @@ class Agent:
             if msg.herder == self.i:
                 self.meas[msg.k] = msg
         elif isinstance(msg, Info):
-            self.pairs.setdefault(msg.round, {})[msg.herder] = (msg.pair, np.asarray(msg.position), self.clock.now())
+            self.pairs.setdefault(msg.round, {})[msg.herder] = (
+                msg.pair,
+                np.asarray(msg.position),
+                self.clock.now(),
+            )
         elif isinstance(msg, Start):
             self._on_start(msg)
         elif isinstance(msg, Stop):
@@ -156,8 +164,10 @@ class Agent:
         if self.state == "starting":
             if self.policy is None:
                 raise RunError(f"herder {self.i}: no start within {self.cfg.join_timeout_s:g} s")
-            missing = sorted(self.participants - self.alive) + ([] if self.world_alive else ["world"])  # type: ignore[list-item]
-            raise RunError(f"herder {self.i}: peers missing at the start: {missing}")
+            missing = [f"herder/{j}" for j in sorted(self.participants - self.alive)]
+            raise RunError(
+                f"herder {self.i}: peers missing at the start: {missing + ([] if self.world_alive else ['world'])}"
+            )
         if self.state == "lingering":
             self.state = "done"
         elif self.pending is not None and now >= self.pending.deadline:
@@ -264,7 +274,9 @@ class Agent:
         z = np.asarray(m.z) if m is not None else np.zeros((0, 2))
         p.own = self.core.info_pair(idx, z, prior=p.prior)
         p.position = self.core.reported_position(prior=p.prior)
-        msg = Info(run=self.cfg.run, round=p.r, herder=self.i, k=p.tick.k, position=p.position, pair=p.own)
+        msg = Info.trusted(
+            run=self.cfg.run, round=p.r, herder=self.i, k=p.tick.k, position=p.position, pair=p.own
+        )
         self.ep.publish(self.keys.herder_info(self.i), msg)
         p.t_sent = self.clock.now()
         p.deadline = p.t_sent + p.wait_s
@@ -289,7 +301,10 @@ class Agent:
             self.missed_rounds += 1
             log.warning(
                 "herder %d: round %d fused without the pairs of herders %s (%.1f ms after its own)",
-                self.i, p.r, lacking, (self.clock.now() - p.t_sent) * 1e3,
+                self.i,
+                p.r,
+                lacking,
+                (self.clock.now() - p.t_sent) * 1e3,
             )
         got[self.i] = (p.own, p.position, p.t_sent)  # whatever else claimed this id
         pairs = {j: v[0] for j, v in got.items() if j in self.participants or j == self.i}
@@ -297,7 +312,7 @@ class Agent:
         self.core.fuse(p.prior, pairs, positions)
         age = max(max((v[2] - p.t_sent) * 1e3 for v in got.values()), 0.0)
         assert self.core.est is not None
-        return p.r, nees(self.core.est, stack(p.tick.x, p.tick.u)), age
+        return p.r, float(nees(self.core.est, stack(p.tick.x, p.tick.u))), float(age)
 
     def command_stretch(self, tick: Tick, *, fused: tuple[float | None, float] | None = None) -> None:
         """Command (and predict) from tick k to the next round tick and publish it as one plan; publish the
@@ -361,9 +376,9 @@ class Agent:
         if not rows:
             return
         if len(rows) == 1:
-            cmd = Command(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])
+            cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])
         else:
-            cmd = Command(run=self.cfg.run, k=k, herder=self.i, udot=rows[0], plan=np.stack(rows[1:]))
+            cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0], plan=np.stack(rows[1:]))
         self.ep.publish(self.keys.herder_cmd(self.i), cmd)
 
     def _status(self, k: int, nees_k: float | None, age: float, truth: tuple[Array, Array]) -> HerderStatus:
@@ -376,17 +391,17 @@ class Agent:
             trace_p = 0.0
         weights = core.last_weights
         last = core.last_fusion
-        return HerderStatus(
+        return HerderStatus.trusted(
             run=self.cfg.run,
             k=k,
             herder=self.i,
             x_hat=x_hat,
             u_hat=u_hat,
             trace_P=trace_p,
-            lam=np.array(list(weights.values())) if weights else np.zeros(0),
-            neighbours=list(weights.keys()),
-            gap=last.gap if last else 0.0,
-            solve_ms=last.solve_ms if last else 0.0,
+            lam=np.array(list(weights.values()), dtype=np.float64) if weights else np.zeros(0),
+            neighbours=tuple(weights.keys()),
+            gap=float(last.gap) if last else 0.0,
+            solve_ms=float(last.solve_ms) if last else 0.0,
             rejected=self.ep.rejected_total,
             nees=nees_k,
             missed_rounds=self.missed_rounds,
@@ -425,7 +440,7 @@ def fetch_scenario(endpoint: Endpoint, config: AgentConfig, deadline: float) -> 
                 doc = decode(raw, run=config.run, expect=ScenarioDoc)
                 return loads_scenario(doc.toml, f"run {config.run} scenario", seed=config.seed)
             except DecodeError as e:
-                endpoint.rejected[getattr(e, "reason", "field")] += 1
+                endpoint.rejected[e.reason] += 1
                 log.warning("herder %d: bad scenario reply: %s", config.herder, e)
         clock.sleep_until(clock.now() + 0.05)
     raise RunError(f"herder {config.herder}: no world answered {key} within {config.join_timeout_s:g} s")

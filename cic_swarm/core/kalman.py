@@ -18,8 +18,8 @@ import numpy as np
 import scipy.linalg.lapack
 from numpy.typing import NDArray
 
-from cic_swarm.core.fusion import FusionResult, fuse
 from cic_swarm.core.errors import EstimatorError
+from cic_swarm.core.fusion import FusionResult, fuse
 
 __all__ = [
     "FloatArray",

@@ -130,22 +130,26 @@ class Endpoint:
         if not isinstance(payload, bytes):  # an in-process run hands message objects over, already valid
             if isinstance(payload, route.expect):
                 return key, payload
-            return self._reject(key, DecodeError(f"unexpected {type(payload).__name__} on {key}", reason="type"))
+            self._reject(key, DecodeError(f"unexpected {type(payload).__name__} on {key}", reason="type"))
+            return None
         try:
             msg = decode(payload, run=self.run, limits=self.limits)
         except DecodeError as exc:
-            return self._reject(key, exc)
+            self._reject(key, exc)
+            return None
         if not isinstance(msg, route.expect):
             names = ", ".join(t.TYPE for t in route.expect)
-            return self._reject(key, DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type"))
+            self._reject(
+                key, DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
+            )
+            return None
         return key, msg
 
     def _reject(self, key: str, exc: DecodeError) -> None:
-        self.rejected[getattr(exc, "reason", "field")] += 1
+        self.rejected[exc.reason] += 1
         if key not in self._logged:
             self._logged.add(key)
             log.warning("rejected a message on %s: %s", key, exc)
-        return None
 
     @property
     def rejected_total(self) -> int:

@@ -92,7 +92,9 @@ class VirtualRun:
         Network latency model; ``None``: every sample is delivered at once (in publication order).
     """
 
-    def __init__(self, clock: VirtualClock, network: InMemoryNetwork, delay: DelayModel | None = None) -> None:
+    def __init__(
+        self, clock: VirtualClock, network: InMemoryNetwork, delay: DelayModel | None = None
+    ) -> None:
         self.clock = clock
         self.network = network
         self.delay = delay
@@ -143,12 +145,14 @@ class VirtualRun:
                 times.append(self._heap[0].t)
             if not times:
                 waiting = [type(p).__name__ for p, _ in self._procs if not p.done]
-                raise RunError(f"virtual run deadlocked: {waiting} wait with no deadline and nothing in flight")
+                raise RunError(
+                    f"virtual run deadlocked: {waiting} wait with no deadline and nothing in flight"
+                )
             t_next = min(times)
             if until_s is not None and t_next > until_s:
                 self.clock.advance_to(until_s)
                 return
             self.clock.advance_to(t_next)
             while self._heap and self._heap[0].t <= self.clock.now():
-                d = heapq.heappop(self._heap)
-                d.sink.put(d.item)
+                due = heapq.heappop(self._heap)
+                due.sink.put(due.item)

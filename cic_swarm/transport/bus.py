@@ -581,8 +581,10 @@ class InMemoryNetwork:
 
     def __init__(self, *, objects: bool = False) -> None:
         self._cond = threading.Condition(threading.RLock())
-        self._subs: list[tuple[str, Sink[Received], InMemoryBus]] = []
-        self._routes: dict[str, list[tuple[Sink[Received], InMemoryBus]]] = {}  # key -> matching inboxes; reset on (un)subscribe
+        self._subs: list[tuple[str, Sink[Any], InMemoryBus]] = []
+        self._routes: dict[
+            str, list[tuple[Sink[Any], InMemoryBus]]
+        ] = {}  # key -> matching inboxes; reset on (un)subscribe
         self._live_subs: list[tuple[str, Sink[LivelinessEvent], InMemoryBus]] = []
         self._queryables: list[tuple[str, QueryHandler, InMemoryBus, int]] = []
         self._tokens: dict[int, tuple[str, InMemoryBus]] = {}
@@ -800,7 +802,9 @@ class InMemoryBus:
     ) -> Subscription[LivelinessEvent]:
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[LivelinessEvent] | Channel[LivelinessEvent] = sink if sink is not None else Inbox(capacity)
+        inbox: Inbox[LivelinessEvent] | Channel[LivelinessEvent] = (
+            sink if sink is not None else Inbox(capacity)
+        )
         undeclare = self._network._subscribe_liveliness(key_expr, inbox, self, history=history)
         sub = Subscription(key_expr, inbox, undeclare)
         self._track(sub)

@@ -658,6 +658,30 @@ class _Message(_Declared):
             return NotImplemented
         return all(_equal(a, b) for a, b in zip(self._GET(self), self._GET(other), strict=True))
 
+    @classmethod
+    def trusted(cls: type[_M], **values: Any) -> _M:
+        """A message of values its sender made itself from its own valid state — no checks, no copies.
+
+        For the hot paths of the world and the agents (a tick, a command plan, a pair, a status per round):
+        the receiver's :func:`decode` checks everything on the wire, and in one process (``sim``) the objects
+        are handed over as they are. The arrays must not be mutated afterwards (the step logic never
+        mutates an array in place). Fields left out take their defaults.
+        """
+        msg = object.__new__(cls)
+        d = msg.__dict__
+        for f in dataclasses.fields(cast(Any, cls)):
+            if f.name in values:
+                d[f.name] = values[f.name]
+            elif f.default is not dataclasses.MISSING:
+                d[f.name] = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                d[f.name] = f.default_factory()
+            else:
+                raise TypeError(f"{cls.__name__}.trusted: missing field {f.name!r}")
+        if unknown := set(values) - set(d):
+            raise TypeError(f"{cls.__name__}.trusted: unknown fields {sorted(unknown)}")
+        return msg
+
     def encode(self) -> bytes:
         """The msgpack bytes of this message (the layout is ``SCHEMA.md``); each class compiles its own."""
         raise NotImplementedError

@@ -357,7 +357,9 @@ class ZenohBus:
     ) -> Subscription[Received]:
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[Received] | Channel[Received] = sink if sink is not None else Inbox(capacity, self._clock)
+        inbox: Inbox[Received] | Channel[Received] = (
+            sink if sink is not None else Inbox(capacity, self._clock)
+        )
 
         def on_sample(sample: zenoh.Sample) -> None:
             inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
@@ -428,7 +430,9 @@ class ZenohBus:
                 except zenoh.ZError:
                     pass
             finally:
-                cast(Any, query).drop()  # finalize now: the querier waits for every matched queryable to drop it
+                cast(
+                    Any, query
+                ).drop()  # finalize now: the querier waits for every matched queryable to drop it
 
     def get(self, key: str, timeout_s: float) -> bytes | None:
         self._check_open()

@@ -190,11 +190,15 @@ class World:
             if i in self.live:
                 self.live.discard(i)
                 self.events.append({"t": float(self.plant.t), "event": "herder_lost", "herder": i})
-                log.warning("herder %d left the roster at t = %.2f s; holding its body still", i, self.plant.t)
+                log.warning(
+                    "herder %d left the roster at t = %.2f s; holding its body still", i, self.plant.t
+                )
         if self.cfg.autostart and self.policy is None and set(range(self.sc.N)) <= self.alive:
             mode = get_mode(self.cfg.mode)
             start = Start(
-                run=self.cfg.run, mode=mode.name, t0=self.clock.wall() + mode.start_lead_s,
+                run=self.cfg.run,
+                mode=mode.name,
+                t0=self.clock.wall() + mode.start_lead_s,
                 herders=list(range(self.sc.N)),
             )
             self.ep.publish(self.keys.ctl_start, start, block=True)
@@ -217,7 +221,11 @@ class World:
     def _on_stop(self, stop: Stop) -> None:
         if stop.reason == "done":
             return  # our own
-        raise RunError(f"world: stopped ({stop.reason})" if self.policy else f"world: stopped before the start ({stop.reason})")
+        raise RunError(
+            f"world: stopped ({stop.reason})"
+            if self.policy
+            else f"world: stopped before the start ({stop.reason})"
+        )
 
     def _on_command(self, c: Command) -> None:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the
@@ -242,7 +250,9 @@ class World:
 
     def _on_status(self, st: HerderStatus) -> None:
         self.agent_rejected[st.herder] = max(self.agent_rejected.get(st.herder, 0), st.rejected)
-        self.agent_missed_rounds[st.herder] = max(self.agent_missed_rounds.get(st.herder, 0), st.missed_rounds)
+        self.agent_missed_rounds[st.herder] = max(
+            self.agent_missed_rounds.get(st.herder, 0), st.missed_rounds
+        )
         if st.gossip_age_ms > 0:
             self.count.gossip_age_ms.append(st.gossip_age_ms)
         if self.plant.is_round(st.k) and st.k <= self.plant.k and st.herder in self.live:
@@ -283,7 +293,7 @@ class World:
     def publish_tick(self) -> None:
         p = self.plant
         x_ref, xd = self._refs_at(p.t)
-        tick = Tick(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
+        tick = Tick.trusted(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
         self._tick_sent = self.clock.now()
         self._responded = set()
         self.ep.publish(self.keys.world_tick, tick)
@@ -291,7 +301,7 @@ class World:
         if p.is_round():
             R = self.sc.estimation.R  # type: ignore[union-attr]
             for i, (idx, z) in p.measure_all(sorted(self.live)).items():
-                m = Measurement(run=self.cfg.run, k=p.k, herder=i, indices=idx, z=z, R=R)
+                m = Measurement.trusted(run=self.cfg.run, k=p.k, herder=i, indices=idx, z=z, R=float(R))
                 self.ep.publish(self.keys.herder_meas(i), m)
                 self.count.messages += 1
 
@@ -306,7 +316,9 @@ class World:
         missed = {i for i in herders if self.plant.k < self.K and self.plant.k not in self.plans.get(i, ())}
         self.count.missed_commands += len(missed)
         if herders and log_timeout_s is not None:
-            log.warning("tick %d: nothing from herders %s within %.1f s", self.plant.k, sorted(herders), log_timeout_s)
+            log.warning(
+                "tick %d: nothing from herders %s within %.1f s", self.plant.k, sorted(herders), log_timeout_s
+            )
 
     def note_tick_lateness(self, seconds: float) -> None:
         self.count.tick_lateness_ms.append(seconds * 1e3)
@@ -345,7 +357,9 @@ class World:
     def finish(self) -> None:
         """The run is over: the verdict (summary), the final status, the stop, the outputs."""
         summary = self._summary(self.stopwatch() - self._t0)
-        self._status("done", success=1.0 if summary["success"] else 0.0, final_error_max_m=summary["final_error_max_m"])
+        self._status(
+            "done", success=1.0 if summary["success"] else 0.0, final_error_max_m=summary["final_error_max_m"]
+        )
         self.ep.publish(self.keys.ctl_stop, Stop(run=self.cfg.run, reason="done"), block=True)
         if self.cfg.out_dir:
             write_outputs(Path(self.cfg.out_dir), summary, self.rec, self.series())
@@ -360,7 +374,10 @@ class World:
             return
         self._next_status = now + self.cfg.status_every_s
         msg = WorldStatus(
-            run=self.cfg.run, k=self.plant.k, t=float(self.plant.t), state=state,  # type: ignore[arg-type]
+            run=self.cfg.run,
+            k=self.plant.k,
+            t=float(self.plant.t),
+            state=state,  # type: ignore[arg-type]
             detail={"host": self.host, **detail},
         )
         self.ep.publish(self.keys.world_status, msg)
@@ -445,7 +462,10 @@ def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict
         except BaseException as e:
             with contextlib.suppress(Exception):
                 msg = WorldStatus(
-                    run=config.run, k=world.plant.k, t=float(world.plant.t), state="failed",
+                    run=config.run,
+                    k=world.plant.k,
+                    t=float(world.plant.t),
+                    state="failed",
                     detail={"error": f"{type(e).__name__}: {e}"[:1000]},
                 )
                 bus.publish(k.world_status, msg.encode(), block=True)

@@ -117,7 +117,7 @@ def test_encoded_messages_give_the_same_realtime_run() -> None:
 
 
 def test_a_pair_past_the_fusion_deadline_is_left_out_of_its_round_and_no_command_waits() -> None:
-    clean, w_clean, _ = run(late=False)
+    _clean, w_clean, _ = run(late=False)
     late, w_late, swarm = run(late=True)
     # herder 0 fused round 7 without herder 2, every other round as in the clean run
     assert LATE_HERDER in w_clean.fused[LATE_ROUND]

@@ -838,3 +838,23 @@ def test_command_covers_its_step_and_its_plan() -> None:
     assert np.array_equal(back.plan, plan) and not back.plan.flags.writeable
     short = Command(RUN, k=0, herder=0, udot=np.zeros(2))
     assert short.steps == 1 and short.plan.shape == (0, 2) and not short.plan.flags.writeable
+
+
+@pytest.mark.parametrize("index", range(len(all_messages(np.random.default_rng(0)))))
+def test_a_trusted_message_equals_the_checked_one_and_encodes_the_same(index: int) -> None:
+    """``trusted`` skips the checks (the hot paths of the world and the agents), nothing else."""
+    msg = all_messages(np.random.default_rng(0))[index]
+    values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+    fast = type(msg).trusted(**values)
+    assert fast == msg
+    assert fast.encode() == msg.encode()
+    assert decode(fast.encode(), run=msg.run) == msg
+
+
+def test_trusted_fills_defaults_and_rejects_unknown_or_missing_fields() -> None:
+    cmd = Command.trusted(run="r", k=3, herder=1, udot=np.zeros(2))
+    assert cmd.plan.shape == (0, 2) and cmd.steps == 1
+    with pytest.raises(TypeError, match="missing field 'herder'"):
+        Command.trusted(run="r", k=3, udot=np.zeros(2))
+    with pytest.raises(TypeError, match="unknown fields"):
+        Command.trusted(run="r", k=3, herder=1, udot=np.zeros(2), speed=1.0)

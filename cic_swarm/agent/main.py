@@ -107,7 +107,10 @@ class Agent:
             0 if scenario.estimation is None else round(scenario.estimation.comm_period_s / self.dt)
         )
         endpoint.limits = Limits(evaders=scenario.M, herders=scenario.N)
-        endpoint.ignore(self.keys.herder_info(self.i))  # the own pair comes back (Zenoh delivers locally)
+        self._info_key = self.keys.herder_info(self.i)
+        self._cmd_key = self.keys.herder_cmd(self.i)
+        self._status_key = self.keys.herder_status(self.i)
+        endpoint.ignore(self._info_key)  # the own pair comes back (Zenoh delivers locally)
         self.host = socket.gethostname()[:64]
         self.state = "starting"  # → running → lingering → done
         self.policy: AgentPolicy | None = None
@@ -277,7 +280,7 @@ class Agent:
         msg = Info.trusted(
             run=self.cfg.run, round=p.r, herder=self.i, k=p.tick.k, position=p.position, pair=p.own
         )
-        self.ep.publish(self.keys.herder_info(self.i), msg)
+        self.ep.publish(self._info_key, msg)
         p.t_sent = self.clock.now()
         p.deadline = p.t_sent + p.wait_s
 
@@ -326,7 +329,7 @@ class Agent:
         rows, _ = self.core.plan(k, self.horizon(k), tick.t, truth)
         self._publish_plan(k, rows)
         if status is not None:  # the world records rounds; monitors 10 Hz
-            self.ep.publish(self.keys.herder_status(self.i), status)
+            self.ep.publish(self._status_key, status)
 
     def command_first(self, tick: Tick) -> None:
         """Realtime, a round tick no plan covers: command step k from the prior at once."""
@@ -359,7 +362,7 @@ class Agent:
         tick, its prior."""
         k = tick.k
         truth = (np.asarray(tick.x), np.asarray(tick.u))
-        self.ep.publish(self.keys.herder_status(self.i), self._status(k, nees_k, age, truth))
+        self.ep.publish(self._status_key, self._status(k, nees_k, age, truth))
         steps = max(0, end - k + 1)
         rows, prior_next = self.core.plan(k, steps, tick.t, keep_at=min(k + self.round_every, self.K))
         self.core.restore(prior_next)
@@ -379,7 +382,7 @@ class Agent:
             cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])
         else:
             cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0], plan=np.stack(rows[1:]))
-        self.ep.publish(self.keys.herder_cmd(self.i), cmd)
+        self.ep.publish(self._cmd_key, cmd)
 
     def _status(self, k: int, nees_k: float | None, age: float, truth: tuple[Array, Array]) -> HerderStatus:
         core = self.core

@@ -295,7 +295,9 @@ class EventInbox:
     def __init__(self, clock: Clock | None = None) -> None:
         self.clock: Clock = clock if clock is not None else WallClock()
         self._items: collections.deque[tuple[Channel[Any], Any]] = collections.deque()
-        self._cond = threading.Condition(threading.Lock())
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self._waiting = 0  # threads in next(): a put notifies only then (the common case has none)
         self._closed = False
         self.channels: list[Channel[Any]] = []
 
@@ -306,7 +308,7 @@ class EventInbox:
         return ch
 
     def _put(self, channel: Channel[Any], item: Any) -> None:
-        with self._cond:
+        with self._lock:
             if self._closed or channel.closed:
                 return
             if channel.queued >= channel.capacity:
@@ -314,7 +316,8 @@ class EventInbox:
             self._items.append((channel, item))
             channel.queued += 1
             channel.received += 1
-            self._cond.notify()
+            if self._waiting:
+                self._cond.notify()
 
     def _drop_oldest(self, channel: Channel[Any]) -> None:
         for j, (ch, _item) in enumerate(self._items):
@@ -325,12 +328,12 @@ class EventInbox:
                 return
 
     def __len__(self) -> int:
-        with self._cond:
+        with self._lock:
             return len(self._items)
 
     def try_next(self) -> tuple[Channel[Any], Any] | None:
         """The oldest event, or ``None`` at once."""
-        with self._cond:
+        with self._lock:
             if not self._items:
                 return None
             ch, item = self._items.popleft()
@@ -346,7 +349,11 @@ class EventInbox:
                 remaining = deadline - self.clock.now()
                 if self._closed or remaining <= 0.0:
                     return None
-                self.clock.wait(self._cond, remaining)
+                self._waiting += 1
+                try:
+                    self.clock.wait(self._cond, remaining)
+                finally:
+                    self._waiting -= 1
             ch, item = self._items.popleft()
             ch.queued -= 1
             return ch, item
@@ -580,7 +587,8 @@ class InMemoryNetwork:
     """
 
     def __init__(self, *, objects: bool = False) -> None:
-        self._cond = threading.Condition(threading.RLock())
+        self._lock = threading.RLock()
+        self._cond = threading.Condition(self._lock)
         self._subs: list[tuple[str, Sink[Any], InMemoryBus]] = []
         self._routes: dict[
             str, list[tuple[Sink[Any], InMemoryBus]]
@@ -608,7 +616,7 @@ class InMemoryNetwork:
 
     # All the methods below are called by InMemoryBus with its own checks done.
     def _publish(self, key: str, payload: object, sender: InMemoryBus) -> None:
-        with self._cond:
+        with self._lock:
             self.published += 1
             route = self._routes.get(key)
             if route is None:

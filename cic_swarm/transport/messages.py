@@ -561,6 +561,14 @@ def group(kind: type, make: Callable[..., Any], doc: str, **parts: Any) -> Any:
 # ---------------------------------------------------------------------------------------------------------
 # Messages
 # ---------------------------------------------------------------------------------------------------------
+def _default_maker(f: dataclasses.Field[Any]) -> Callable[[], Any] | None:
+    if f.default is not dataclasses.MISSING:
+        return functools.partial(_same, f.default)
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory
+    return None
+
+
 def _same(value: Any) -> Any:
     return value
 
@@ -611,6 +619,8 @@ class _Declared:
     """The wire fields, in wire order (a group's parts in its place)."""
     _GET: ClassVar[operator.attrgetter[Any]]
     """``run`` and the values of :attr:`LEAVES`, as a tuple."""
+    _DEFAULTS: ClassVar[dict[str, Callable[[], Any] | None]] = {}
+    """Every field → a maker of its default (None: required), for :meth:`_Message.trusted`."""
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -633,6 +643,7 @@ class _Declared:
         cls.FIELDS = tuple(specs.values())
         cls.LEAVES = tuple(p for s in cls.FIELDS for p in (s.parts if isinstance(s, _Group) else (s,)))
         cls._GET = operator.attrgetter("run", *(leaf.path for leaf in cls.LEAVES))
+        cls._DEFAULTS = {f.name: _default_maker(f) for f in dataclasses.fields(cast(Any, cls))}
         setattr(cls, "encode", _encoder(cls.TYPE, cls.LEAVES))  # noqa: B010 (mypy: not a method assignment)
         fields = "".join(f"    {spec.key}\n        {spec.doc}\n" for spec in cls.FIELDS)
         cls.__doc__ = f"{cls.__doc__ or ''}{_FIELDS_HEADING}{fields}"
@@ -669,17 +680,15 @@ class _Message(_Declared):
         """
         msg = object.__new__(cls)
         d = msg.__dict__
-        for f in dataclasses.fields(cast(Any, cls)):
-            if f.name in values:
-                d[f.name] = values[f.name]
-            elif f.default is not dataclasses.MISSING:
-                d[f.name] = f.default
-            elif f.default_factory is not dataclasses.MISSING:
-                d[f.name] = f.default_factory()
-            else:
-                raise TypeError(f"{cls.__name__}.trusted: missing field {f.name!r}")
-        if unknown := set(values) - set(d):
-            raise TypeError(f"{cls.__name__}.trusted: unknown fields {sorted(unknown)}")
+        d.update(values)
+        if d.keys() != cls._DEFAULTS.keys():
+            for name, default in cls._DEFAULTS.items():
+                if name not in d:
+                    if default is None:
+                        raise TypeError(f"{cls.__name__}.trusted: missing field {name!r}")
+                    d[name] = default()
+            if unknown := set(d) - set(cls._DEFAULTS):
+                raise TypeError(f"{cls.__name__}.trusted: unknown fields {sorted(unknown)}")
         return msg
 
     def encode(self) -> bytes:

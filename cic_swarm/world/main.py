@@ -243,8 +243,9 @@ class World:
             self.count.lateness_ms.append((self.clock.now() - self._tick_sent) * 1e3)
         plan = self.plans.setdefault(c.herder, {})
         plan[c.k] = c.udot
-        for j, row in enumerate(c.plan, start=c.k + 1):
-            plan[j] = row
+        if len(c.plan):
+            for j, row in enumerate(c.plan, start=c.k + 1):
+                plan[j] = row
         for j in range(c.k, k):
             plan.pop(j, None)
 
@@ -289,6 +290,19 @@ class World:
             for i in self.live
             if (need_cmd and k not in self.plans.get(i, ())) or (need_status and i not in statuses)
         }
+
+    def complete(self, k: int) -> bool:
+        """Whether nothing is missing for step k (:meth:`waiting_for` is empty), cheaply: it runs per event."""
+        if k < self.K:
+            plans = self.plans
+            for i in self.live:
+                p = plans.get(i)
+                if p is None or k not in p:
+                    return False
+        if self.is_round(k):
+            statuses = self.round_statuses.get(k)
+            return statuses is not None and self.live <= statuses.keys()
+        return True
 
     def publish_tick(self) -> None:
         p = self.plant

@@ -58,6 +58,10 @@ from cic_swarm.world.plant import Plant
 
 log = logging.getLogger("cic_swarm.world")
 
+START_ROSTER_GRACE_S = 5.0
+"""After a start, how long the world waits for the liveliness of the herders it names (whoever sent the start
+saw them; this world's session may learn of them a moment later)."""
+
 Progress = Callable[[int, int], None]
 
 
@@ -131,6 +135,7 @@ class World:
         self.summary: dict[str, Any] | None = None
         self._responded: set[int] = set()  # herders whose command came since the last tick
         self._tick_sent = 0.0
+        self._start: Start | None = None
         self._start_deadline = self.clock.now() + config.start_timeout_s
         self._next_status = self.clock.now()
         self._t0 = 0.0
@@ -171,6 +176,9 @@ class World:
             self.policy.on_time(self, now)
             return
         if now >= self._start_deadline:
+            if self._start is not None:
+                missing = sorted(set(self._start.herders) - self.alive)
+                raise RunError(f"world: herders {missing} are not alive at the start")
             missing = sorted(set(range(self.sc.N)) - self.alive)
             raise RunError(
                 f"world: no start within {self.cfg.start_timeout_s:g} s (herders missing: {missing})"
@@ -193,7 +201,8 @@ class World:
                 log.warning(
                     "herder %d left the roster at t = %.2f s; holding its body still", i, self.plant.t
                 )
-        if self.cfg.autostart and self.policy is None and set(range(self.sc.N)) <= self.alive:
+        self._begin_if_ready()
+        if self.cfg.autostart and self._start is None and set(range(self.sc.N)) <= self.alive:
             mode = get_mode(self.cfg.mode)
             start = Start(
                 run=self.cfg.run,
@@ -205,13 +214,21 @@ class World:
             self._on_start(start)
 
     def _on_start(self, start: Start) -> None:
-        if self.policy is not None:
+        if self.policy is not None or self._start is not None:
             return  # our own autostart coming back, or a repeated start
+        get_mode(start.mode)  # an unknown mode fails now
+        self._start = start
+        # The start can overtake a herder's liveliness token (another session saw the whole roster first):
+        # wait for the named herders, bounded, before starting.
+        self._start_deadline = min(self._start_deadline, self.clock.now() + START_ROSTER_GRACE_S)
+        self._begin_if_ready()
+
+    def _begin_if_ready(self) -> None:
+        start = self._start
+        if start is None or self.policy is not None or not set(start.herders) <= self.alive:
+            return
         mode = get_mode(start.mode)
-        self.live = set(start.herders) & self.alive
-        missing = set(start.herders) - self.live
-        if missing:
-            raise RunError(f"world: herders {sorted(missing)} are not alive at the start")
+        self.live = set(start.herders)
         self.mode = mode.name
         self._responded = set(self.live)  # commands before the first tick are not timed
         self._t0 = self.stopwatch()

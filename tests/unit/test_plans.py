@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cic_swarm.agent.main import horizon
+from cic_swarm.errors import RunError
 from cic_swarm.runtime.clock import VirtualClock
 from cic_swarm.runtime.endpoint import Endpoint
 from cic_swarm.runtime.modes import plan_end, reach
 from cic_swarm.scenario import load_scenario
-from cic_swarm.transport.bus import InMemoryBus
-from cic_swarm.transport.messages import Command
-from cic_swarm.world.main import World, WorldConfig
+from cic_swarm.transport.bus import InMemoryBus, LivelinessEvent
+from cic_swarm.transport.messages import Command, Start
+from cic_swarm.world.main import START_ROSTER_GRACE_S, World, WorldConfig
 
 
 def test_horizon_reaches_the_next_round_tick_or_the_end() -> None:
@@ -59,3 +61,31 @@ def test_a_later_command_overrides_and_a_late_one_keeps_only_its_future_rows() -
     w.live = {0}
     w._on_command(Command("r", k=0, herder=1, udot=np.ones(2)))  # a lost herder: ignored
     assert sorted(w.plans[1]) == [5, 6, 7]
+
+
+def _start(w: World) -> Start:
+    return Start(run="r", mode="lockstep", t0=0.0, herders=list(range(w.sc.N)))
+
+
+def test_a_start_that_overtakes_a_herders_token_waits_for_it() -> None:
+    """The supervisor saw the whole roster; this world's session may hear of the last token a moment later."""
+    w = _world()
+    w.live = set()
+    for i in range(w.sc.N - 1):
+        w.handle(LivelinessEvent(w.keys.alive_herder(i), True))
+    w.handle((w.keys.ctl_start, _start(w)))
+    assert w.policy is None  # not started: herder 4 is not alive yet for this world
+    w.handle(LivelinessEvent(w.keys.alive_herder(w.sc.N - 1), True))
+    assert w.policy is not None and w.live == set(range(w.sc.N))
+
+
+def test_a_herder_missing_after_the_start_grace_is_named() -> None:
+    w = _world()
+    w.live = set()
+    for i in range(w.sc.N - 1):
+        w.handle(LivelinessEvent(w.keys.alive_herder(i), True))
+    w.handle((w.keys.ctl_start, _start(w)))
+    w.on_time(w.clock.now() + 0.5 * START_ROSTER_GRACE_S)  # within the grace: a waiting status, no error
+    assert w.policy is None
+    with pytest.raises(RunError, match=r"herders \[4\] are not alive at the start"):
+        w.on_time(w.clock.now() + START_ROSTER_GRACE_S)

@@ -106,6 +106,7 @@ class Agent:
         self.round_every = (
             0 if scenario.estimation is None else round(scenario.estimation.comm_period_s / self.dt)
         )
+        self._every = self.round_every if self.core.estimating else 0  # rounds of this herder's own estimate
         endpoint.limits = Limits(evaders=scenario.M, herders=scenario.N)
         self._info_key = self.keys.herder_info(self.i)
         self._cmd_key = self.keys.herder_cmd(self.i)
@@ -234,13 +235,13 @@ class Agent:
 
     # -- the step logic the mode sequences (runtime.modes.HerderSteps) -------------------------------------
     def estimating(self) -> bool:
-        return self.core.estimating
+        return self._every > 0
 
     def is_round(self, k: int) -> bool:
-        return self.core.estimating and self.round_every > 0 and k % self.round_every == 0
+        return self._every > 0 and k % self._every == 0
 
     def horizon(self, k: int) -> int:
-        return horizon(k, self.K, self.round_every if self.core.estimating else 0)
+        return horizon(k, self.K, self._every)
 
     def open_round(self, tick: Tick, wait_s: float) -> None:
         """Open round k/R at tick k on the prior now; its own pair goes out once the measurement is in."""
@@ -288,7 +289,9 @@ class Agent:
         return (self.participants & self.alive) | {self.i}
 
     def _round_complete(self, p: PendingRound) -> bool:
-        return self._expected() <= self.pairs.get(p.r, {}).keys() | {self.i}
+        got = self.pairs.get(p.r, {})
+        alive, i = self.alive, self.i
+        return all(j in got for j in self.participants if j in alive and j != i)
 
     def finish_round(self) -> tuple[int, float | None, float]:
         """Fuse what arrived for the open round on its prior (eq. 10); returns (round, NEES, gossip age ms)."""

@@ -120,7 +120,7 @@ class VirtualRun:
         """Handle every event ready now and every deadline that has come; whether anything happened."""
         progressed = False
         for process, endpoint in self._procs:
-            while not process.done and (event := endpoint.try_next()) is not None:
+            while endpoint.inbox and not process.done and (event := endpoint.try_next()) is not None:
                 process.handle(event)
                 progressed = True
             due = None if process.done else process.deadline()

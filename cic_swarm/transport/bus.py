@@ -331,6 +331,10 @@ class EventInbox:
         with self._lock:
             return len(self._items)
 
+    def __bool__(self) -> bool:
+        """Whether an event is queued (a hint without the lock: the deque's own truth is atomic)."""
+        return bool(self._items)
+
     def try_next(self) -> tuple[Channel[Any], Any] | None:
         """The oldest event, or ``None`` at once."""
         with self._lock:

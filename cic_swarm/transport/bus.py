@@ -274,6 +274,7 @@ class Channel(Generic[T]):
         self.received = 0
         self.dropped = 0
         self.closed = False
+        self.put = functools.partial(inbox._put, self)  # type: ignore[method-assign]  # one call, not two
 
     def put(self, item: T) -> None:
         self.inbox._put(self, item)
@@ -751,9 +752,12 @@ class InMemoryBus:
             self._handles.append(handle)
 
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
-        self._check_open()
+        if self._closed:
+            raise BusClosedError(f"{self!r} is closed")
         _concrete(key)
-        if isinstance(payload, bytes | bytearray | memoryview):
+        if type(payload) is bytes:
+            self._network._publish(key, payload, self)
+        elif isinstance(payload, bytearray | memoryview):
             self._network._publish(key, bytes(payload), self)
         elif self._network.objects:
             self._network._publish(key, payload, self)

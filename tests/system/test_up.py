@@ -123,11 +123,11 @@ def test_missing_herder_is_named_after_the_roster_deadline(tmp_path: Path) -> No
         scenario_ref=str(path),
         scenario=load_scenario(path),
         out_dir=tmp_path / "missing",
-        roster_timeout_s=20.0,  # long enough for five processes to start on a loaded machine
+        roster_timeout_s=15.0,  # long enough for five processes to start on a loaded machine
         skip_herders=(3,),
     )
     t0 = time.monotonic()
-    with pytest.raises(RunError, match=r"missing from the roster after 20 s: herder/3 \("):
+    with pytest.raises(RunError, match=r"missing from the roster after 15 s: herder/3 \("):
         run_up(cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c))), loopback_endpoint())
     assert time.monotonic() - t0 < 60.0
 

@@ -106,7 +106,7 @@ class Endpoint:
             got = self.inbox.next(deadline - self.clock.now())
             if got is None:
                 return None
-            event = self._accept(*got)
+            event = self.accept(*got)
             if event is not None:
                 return event
 
@@ -116,11 +116,12 @@ class Endpoint:
             got = self.inbox.try_next()
             if got is None:
                 return None
-            event = self._accept(*got)
+            event = self.accept(*got)
             if event is not None:
                 return event
 
-    def _accept(self, channel: Channel[Any], item: Any) -> Event | None:
+    def accept(self, channel: Channel[Any], item: Any) -> Event | None:
+        """The event of one sample of ``channel`` — decoded and checked — or None (rejected, ignored)."""
         route = self._routes[channel]
         if route.liveliness:
             return item if isinstance(item, LivelinessEvent) else None

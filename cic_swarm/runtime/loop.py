@@ -15,6 +15,7 @@ never waits itself. Two drivers run the same processes:
 
 from __future__ import annotations
 
+import collections
 import heapq
 import itertools
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from typing import Any, Protocol, TypeAlias
 from cic_swarm.errors import RunError
 from cic_swarm.runtime.clock import Clock, VirtualClock
 from cic_swarm.runtime.endpoint import Endpoint, Event
-from cic_swarm.transport.bus import InMemoryNetwork, Sink
+from cic_swarm.transport.bus import Channel, EventInbox, InMemoryNetwork, Sink
 
 __all__ = ["DelayModel", "Process", "VirtualRun", "serve"]
 
@@ -102,23 +103,49 @@ class VirtualRun:
         self._procs: list[tuple[Process, Endpoint]] = []
         self._heap: list[_Delivery] = []
         self._seq = itertools.count()
-        network.deliver = self._deliver if delay is not None else None
+        self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
+        self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
+        network.deliver = self._deliver
 
     def add(self, process: Process, endpoint: Endpoint) -> None:
         """Drive ``process``, whose events arrive on ``endpoint`` (processes run in the order added)."""
         self._procs.append((process, endpoint))
+        self._targets[endpoint.inbox] = (process, endpoint)
 
     def _deliver(self, sink: Sink[Any], item: Any, sender: str, receiver: str) -> None:
-        assert self.delay is not None
+        """Every sample of the network: to the run's one FIFO now, or (delayed) to the heap of the future."""
+        if self.delay is None:
+            self._ready.append((sink, item))
+            return
         d = self.delay(item[0], item[1], sender, receiver, self.clock.now())
         if d is None:
             self.dropped += 1
             return
         heapq.heappush(self._heap, _Delivery(self.clock.now() + max(0.0, d), next(self._seq), sink, item))
 
+    def _dispatch_ready(self) -> bool:
+        """Hand every delivered sample to its process, in delivery order (one FIFO for the whole run: no
+        per-process inbox, lock or wake-up on this path); a sink the run does not drive gets it as usual."""
+        ready, targets = self._ready, self._targets
+        progressed = bool(ready)
+        while ready:
+            sink, item = ready.popleft()
+            target = targets.get(sink.inbox) if isinstance(sink, Channel) else None
+            if target is None:
+                sink.put(item)
+                continue
+            process, endpoint = target
+            if process.done or sink.closed:
+                continue
+            sink.received += 1
+            event = endpoint.accept(sink, item)
+            if event is not None:
+                process.handle(event)
+        return progressed
+
     def _step_ready(self) -> bool:
         """Handle every event ready now and every deadline that has come; whether anything happened."""
-        progressed = False
+        progressed = self._dispatch_ready()
         for process, endpoint in self._procs:
             while endpoint.inbox and not process.done and (event := endpoint.try_next()) is not None:
                 process.handle(event)
@@ -155,4 +182,4 @@ class VirtualRun:
             self.clock.advance_to(t_next)
             while self._heap and self._heap[0].t <= self.clock.now():
                 due = heapq.heappop(self._heap)
-                due.sink.put(due.item)
+                self._ready.append((due.sink, due.item))

@@ -131,7 +131,7 @@ class VirtualRun:
         while ready:
             sink, item = ready.popleft()
             target = targets.get(sink.inbox) if isinstance(sink, Channel) else None
-            if target is None:
+            if target is None or not isinstance(sink, Channel):
                 sink.put(item)
                 continue
             process, endpoint = target

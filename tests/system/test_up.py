@@ -83,7 +83,7 @@ def test_sigint_stops_every_child_within_3_s(tmp_path: Path) -> None:
         code = proc.wait(10.0)
         elapsed = time.monotonic() - t0
         assert code == 130, proc.stderr.read().decode() if proc.stderr else ""
-        assert elapsed < 8.0  # 2 s of grace, then SIGKILL: 3 s on an idle machine; generous for a loaded one
+        assert elapsed < 5.0  # 2 s of grace, then SIGKILL: under 3 s idle (and loaded, load ≈ 4); a margin
         wait_for(lambda: not any(pid_alive(p) for p in kids), 1.0, "children to be gone")
     finally:
         if proc.poll() is None:

@@ -16,7 +16,7 @@ class ConfigError(CicError, ValueError):
     """A scenario or configuration value is wrong. The message names the field (and the file)."""
 
 
-RejectReason = Literal["payload", "version", "type", "run", "field", "limits"]
+RejectReason = Literal["payload", "version", "type", "run", "field", "limits", "identity"]
 """Why a wire message was rejected: the :attr:`DecodeError.reason` slugs (meanings in :data:`REASON_MEANINGS`)."""
 
 REASON_MEANINGS: Final[Mapping[RejectReason, str]] = {
@@ -26,6 +26,7 @@ REASON_MEANINGS: Final[Mapping[RejectReason, str]] = {
     "run": "the message is for another run",
     "field": "a field is missing, unknown, ill-typed, of a bad shape, non-finite, out of range or inconsistent",
     "limits": "the message does not fit the scenario (sizes, herder ids, entity indices)",
+    "identity": "the herder id in the key and in the message differ (one herder speaking for another)",
 }
 REJECT_REASONS: Final[tuple[RejectReason, ...]] = get_args(RejectReason)
 """Every rejection reason, in a fixed order (e.g. to count rejections by reason)."""
@@ -35,7 +36,8 @@ class DecodeError(CicError, ValueError):
     """A wire message could not be decoded or failed validation.
 
     ``reason`` is a short slug from :data:`REJECT_REASONS` saying which rule the message broke: ``payload``,
-    ``version``, ``type``, ``run``, ``field`` (the default) or ``limits`` (see :data:`REASON_MEANINGS`).
+    ``version``, ``type``, ``run``, ``field`` (the default), ``limits`` or ``identity`` (see
+    :data:`REASON_MEANINGS`; ``identity`` is checked by the receiver against the key, not by :func:`decode`).
     """
 
     def __init__(self, message: str, reason: RejectReason = "field") -> None:

@@ -2,7 +2,9 @@
 
 Every subscription of a process delivers into one :class:`~cic_swarm.transport.bus.EventInbox` (the network
 callbacks only enqueue); :meth:`Endpoint.next` pops the oldest sample, decodes and validates it against the
-message type its key carries and the scenario's limits, and returns it as an event — or counts it by reason,
+message type its key carries and the scenario's limits — and a herder's message against the herder id of its
+key (a pair, command, measurement or status of herder j on herder i's key is rejected: ``identity``) —, and
+returns it as an event — or counts it by reason,
 logs it once per key, and goes on waiting. Nothing that failed validation ever reaches a process.
 
 Events are ``(key, message)`` pairs for samples and :class:`~cic_swarm.transport.bus.LivelinessEvent` for
@@ -71,6 +73,7 @@ class Endpoint:
         self._routes: dict[Channel[Any], _Route] = {}
         self._subs: list[Subscription[Any]] = []
         self._ignored: set[str] = set()
+        self._key_ids: dict[str, int | None] = {}
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
@@ -138,6 +141,12 @@ class Endpoint:
         except DecodeError as exc:
             self._reject(key, exc)
             return None
+        herder = getattr(msg, "herder", None)
+        if herder is not None and self._key_herder(key) not in (None, herder):
+            self._reject(
+                key, DecodeError(f"a {msg.TYPE!r} of herder {herder} on the key {key}", reason="identity")
+            )
+            return None
         if not isinstance(msg, route.expect):
             names = ", ".join(t.TYPE for t in route.expect)
             self._reject(
@@ -145,6 +154,19 @@ class Endpoint:
             )
             return None
         return key, msg
+
+    def _key_herder(self, key: str) -> int | None:
+        """The herder id of a ``…/herder/<i>/…`` key (remembered per key), or None for any other key."""
+        try:
+            return self._key_ids[key]
+        except KeyError:
+            try:
+                i: int | None = self.keys.parse_herder_key(key)[1]
+            except DecodeError:
+                i = None
+            if len(self._key_ids) < 4096:
+                self._key_ids[key] = i
+            return i
 
     def _reject(self, key: str, exc: DecodeError) -> None:
         self.rejected[exc.reason] += 1

@@ -617,8 +617,8 @@ def test_malformed_raises_decode_error(payload: bytes, match: str, reason: str) 
 
 
 def test_every_reason_is_tested_and_documented() -> None:
-    assert {r for *_, r in MALFORMED} == set(REJECT_REASONS)
-    assert REJECT_REASONS == ("payload", "version", "type", "run", "field", "limits")
+    assert {r for *_, r in MALFORMED} == set(REJECT_REASONS) - {"identity"}  # checked against the key
+    assert REJECT_REASONS == ("payload", "version", "type", "run", "field", "limits", "identity")
     assert set(REASON_MEANINGS) == set(REJECT_REASONS)
 
 

@@ -30,6 +30,29 @@ bench_app = typer.Typer(
 )
 app.add_typer(bench_app, name="bench")
 
+
+def _show_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            v = version("cic-swarm")
+        except PackageNotFoundError:  # run from a source tree that is not installed
+            from cic_swarm import __version__ as v
+        console.print(f"cic-swarm {v}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_show_version, is_eager=True, help="Print the version and exit."),
+    ] = False,
+) -> None:
+    """Distributed multi-robot herding: Implicit Control + CO-DKF estimation, one process per robot over Zenoh."""
+
+
 # Wide tables stay readable when the output is a file or a pipe (Rich would otherwise assume 80 columns).
 console = Console(width=None if sys.stdout.isatty() else 160)
 err_console = Console(stderr=True)
@@ -47,6 +70,14 @@ OutOpt = Annotated[
     ),
 ]
 SeedOpt = Annotated[int | None, typer.Option("--seed", help="Override the scenario's seed.")]
+
+
+def _named(option: str, check: Callable[[str], Any], value: str) -> Any:
+    """``check(value)``, its ConfigError reworded to name the command-line option."""
+    try:
+        return check(value)
+    except ConfigError as e:
+        raise ConfigError(f"{option}: {e}") from None
 
 
 def _fail(e: CicError) -> None:
@@ -191,6 +222,17 @@ def up(
     out: OutOpt = None,
     mode: ModeOpt = "lockstep",
     seed: SeedOpt = None,
+    run: Annotated[
+        str | None,
+        typer.Option("--run", help="Run id (default: run-<random>); monitors use it (list, echo)."),
+    ] = None,
+    router_listen: Annotated[
+        str | None,
+        typer.Option(
+            "--router-listen",
+            help="Endpoint the router child listens on, e.g. tcp/127.0.0.1:7447 (default: a free loopback port).",
+        ),
+    ] = None,
     roster_timeout: Annotated[float, typer.Option(help="Seconds to wait for every process to join.")] = 60.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -204,7 +246,8 @@ def up(
 
     from cic_swarm.report import print_verdict
     from cic_swarm.supervisor import UpConfig, run_up
-    from cic_swarm.transport.zenoh_bus import ZenohBus, loopback_endpoint
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
 
     def go() -> int:
         get_mode(mode)  # an unknown mode is a ConfigError naming the known ones
@@ -217,16 +260,20 @@ def up(
             mode=mode,
             seed=seed,
             roster_timeout_s=roster_timeout,
+            **({} if run is None else {"run": _named("--run", validate_run, run)}),
         )
-        router = loopback_endpoint()
+        router = router_listen or loopback_endpoint()
+        # a malformed endpoint fails here, before any child starts
+        _named("--router-listen", lambda ep: BusConfig(mode="router", listen=(ep,)), router)
 
         def make_bus(connect: list[str]) -> Any:
             return ZenohBus(_bus_config("client", None, connect, None, False))
 
         err_console.print(
-            f"[bold]cic-swarm up[/bold] {sc.name}: router + world + {sc.N} herder processes "
-            f"({mode}), run id {cfg.run}"
+            f"[bold]cic-swarm up[/bold] {sc.name}: router + world + {sc.N} herder processes ({mode})"
         )
+        # one line, never wrapped, for scripts and for the monitoring commands (list/echo/hz --connect)
+        err_console.print(f"run {cfg.run} router {router}", soft_wrap=True, highlight=False, markup=False)
         with Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),

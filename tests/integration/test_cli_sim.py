@@ -93,3 +93,18 @@ def test_help_explains_commands() -> None:
     assert r.exit_code == 0
     for cmd in ("sim", "scenarios", "plot", "bench"):
         assert cmd in r.output
+
+
+def test_version() -> None:
+    from importlib.metadata import version
+
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.stdout.strip() == f"cic-swarm {version('cic-swarm')}"
+
+
+def test_up_names_bad_run_ids_and_endpoints_by_option_before_starting_anything(tmp_path: Path) -> None:
+    r = runner.invoke(app, ["up", "--run", "a/b", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--run: run id 'a/b' is invalid" in r.output
+    r = runner.invoke(app, ["up", "--router-listen", "7447", "--out", str(tmp_path / "y")])
+    assert r.exit_code == 2 and "--router-listen:" in r.output
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()  # no child was started

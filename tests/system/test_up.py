@@ -185,3 +185,19 @@ def test_monitoring_commands_on_a_live_run(tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
+
+
+def test_up_with_a_chosen_run_id_and_router_endpoint_says_both_on_one_line(tmp_path: Path) -> None:
+    """So the README's monitoring commands (`list/echo/hz --connect ENDPOINT`, keys of run RUN) work on `up`."""
+    from cic_swarm.transport.zenoh_bus import free_port
+
+    path = write_short(tmp_path, "paper-3x3-heterogeneous", 2.0)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "named"
+    r = run_cli(
+        ["up", str(path), "--run", "demo-sys", "--router-listen", endpoint, "--out", str(out), "--quiet"]
+    )
+    assert r.returncode in (0, 1), r.stdout + r.stderr
+    assert f"run demo-sys router {endpoint}\n" in r.stderr
+    assert endpoint in (out / "logs" / "router.log").read_text()
+    assert load_summary(out)["sim_time_s"] == pytest.approx(2.0)

@@ -7,7 +7,7 @@ can share the network. Nobody outside this module formats key strings.
 Keys of a run ``R`` (``i`` is a herder index)::
 
     cic/@v1/R/world/tick           world -> all          Tick: the lockstep clock + true positions
-    cic/@v1/R/world/truth          world -> monitors     Tick (same schema; may be decimated)
+    cic/@v1/R/world/truth          world -> monitors     Tick (same schema; every 0.1 s simulated)
     cic/@v1/R/world/status         world -> monitors     WorldStatus
     cic/@v1/R/world/scenario       queryable (world)     ScenarioDoc (reply)
     cic/@v1/R/herder/i/meas        world -> i            Measurement

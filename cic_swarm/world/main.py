@@ -58,6 +58,9 @@ from cic_swarm.world.plant import Plant
 
 log = logging.getLogger("cic_swarm.world")
 
+TRUTH_EVERY_S = 0.1
+"""How often the world publishes the truth on ``world/truth`` (simulated seconds; 10 Hz, like the rounds)."""
+
 START_ROSTER_GRACE_S = 5.0
 """After a start, how long the world waits for the liveliness of the herders it names (whoever sent the start
 saw them; this world's session may learn of them a moment later)."""
@@ -140,6 +143,8 @@ class World:
         self._next_status = self.clock.now()
         self._t0 = 0.0
         self._progress_every = max(1, self.K // 100)
+        self._truth_every = max(1, round(TRUTH_EVERY_S / self.dt))
+        self._truth_key = self.keys.world_truth
 
     # -- the reactor ------------------------------------------------------------------------------------
     @property
@@ -292,7 +297,16 @@ class World:
         return self.erec is not None and self.plant.is_round(k)
 
     def record_truth(self) -> None:
-        self.rec.record(self.plant.k, self.plant.x, self.plant.u, self.plant.goal)
+        """Record step k's truth for the verdict, and publish it on ``world/truth`` every
+        :data:`TRUTH_EVERY_S` of simulated time (and at the last step) for monitors and recorders."""
+        p = self.plant
+        self.rec.record(p.k, p.x, p.u, p.goal)
+        if p.k % self._truth_every == 0 or p.k == self.K:
+            x_ref, xd = self._refs_at(p.t)
+            truth = Tick.trusted(
+                run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd
+            )
+            self.ep.publish(self._truth_key, truth)  # monitoring: not counted in comm.messages
 
     def covered(self, k: int) -> bool:
         """Whether every live herder's command for step k is in."""
@@ -485,7 +499,9 @@ def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict
             subscribe(ep)
             k = ep.keys
             with bus.declare_queryable(k.world_scenario, lambda _q: doc), bus.declare_token(k.alive_world):
-                for key in [k.world_tick, k.world_status] + [k.herder_meas(i) for i in range(sc.N)]:
+                for key in [k.world_tick, k.world_truth, k.world_status] + [
+                    k.herder_meas(i) for i in range(sc.N)
+                ]:
                     bus.prepare(key)
                 serve(world, ep, clock)
             assert world.summary is not None

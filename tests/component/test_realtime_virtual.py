@@ -138,3 +138,17 @@ def test_a_pair_past_the_fusion_deadline_is_left_out_of_its_round_and_no_command
     assert any(not np.array_equal(rows_late[k], rows_clean[k]) for k in range(k_late + 1, k_late + 16))
     # the run still herds (one degraded round is not a failure) and the late pair was not used later
     assert late["estimation"]["rmse_evaders_m"] < 0.5
+
+
+def test_the_world_publishes_the_truth_at_10_hz_for_monitors() -> None:
+    from cic_swarm.transport.keys import Keys
+
+    swarm = build_swarm(scenario(), mode="lockstep")
+    monitor = swarm.network.bus("monitor").subscribe(Keys("sim").world_truth)
+    swarm.run()
+    got = [payload for _key, payload in monitor.drain()]
+    assert [m.k for m in got] == list(range(0, 201, 10))  # every 0.1 s of the 2 s run, the last step included
+    rec = swarm.world.rec
+    for m in got:
+        np.testing.assert_array_equal(m.x, rec.x[m.k])
+        np.testing.assert_array_equal(m.u, rec.u[m.k])

@@ -99,6 +99,11 @@ class Recorder:
             self.events.append({"t": float(t), "event": "split", "sizes": np.bincount(goal.groups).tolist()})
 
 
+TRACKING_SETTLE_S = 20.0
+"""The moving-reference tracking RMS is measured from this long after the references start moving (the
+transient of the switch excluded, implicit-control.md §7): RMS over time and evaders of ‖x_j − x*_j‖."""
+
+
 def settling_time(t: Array, err_max: Array, tol: float) -> float | None:
     """First time from which err_max stays below tol until the end; None if it is not below at the end."""
     below = err_max < tol
@@ -136,11 +141,11 @@ def summarize(
         "checkpoints": {f"{c:g}": float(err_max[round(c / s.dt_s)]) for c in s.checkpoints_s},
     }
     refs = s.references()
-    moving_from = float(np.min(refs.start_s))
-    if s.herd.control == "individual" and moving_from <= sim_time:
-        sel = rec.t >= moving_from
+    tracking_from = float(np.min(refs.start_s)) + TRACKING_SETTLE_S
+    if s.herd.control == "individual" and tracking_from <= sim_time:
+        sel = rec.t >= tracking_from
         out["tracking_rms_m"] = float(np.sqrt(np.mean(rec.member_err[sel] ** 2)))
-        out["tracking_from_s"] = moving_from
+        out["tracking_from_s"] = tracking_from
     if s.herd.control != "individual":
         out["member_final_error_m"] = rec.member_err[-1].tolist()
     out["events"] = rec.events

@@ -55,7 +55,7 @@ class References:
     """Per-evader references: static targets, optionally switching to a sinusoid (paper IV-A).
 
     From ``start_s[j]`` on (``inf`` = static for ever) the reference of evader j moves as
-    ẋ* = v_j, ẏ* = A_j w_j cos(w_j t' + φ_j), t' = t − start_s[j], so it does not jump at the switch.
+    ẋ* = v_j, ẏ* = A_j w_j cos(w_j t + φ_j) — the phase in absolute time (see :meth:`at`) — without a jump.
 
     Parameters
     ----------
@@ -83,15 +83,22 @@ class References:
         object.__setattr__(self, "_first_move", float(np.min(self.start_s)) if self.start_s.size else np.inf)
 
     def at(self, t: float) -> tuple[Array, Array, Array]:
-        """Reference position, velocity and acceleration at time t: three (M, 2) arrays (do not modify)."""
+        """Reference position, velocity and acceleration at time t: three (M, 2) arrays (do not modify).
+
+        Moving from ``start_s[j]`` on: ẋ* = v_j, ẏ* = A_j w_j cos(w_j t + φ_j) with the phase in absolute
+        time t, as the authors' code has it (implicit-control.md §4, corrected); the position is integrated
+        from the static target at the switch, x* = x*₀ + v_j (t − s_j), y* = y*₀ + A_j (sin(w_j t + φ_j) −
+        sin(w_j s_j + φ_j)), so it does not jump (only the velocity starts mid-period).
+        """
         if t < self._first_move:  # type: ignore[attr-defined]
             return self.target, self._zero, self._zero  # type: ignore[attr-defined]
-        tp = np.maximum(t - self.start_s, 0.0)  # inf start → 0
         moving = t >= self.start_s
-        arg = self.w * tp + self.phase
+        tp = np.where(moving, t - self.start_s, 0.0)  # (an infinite start never moves)
+        arg = self.w * np.where(moving, t, 0.0) + self.phase
+        arg0 = self.w * np.where(moving, self.start_s, 0.0) + self.phase
         x_ref = self.target.copy()
         x_ref[:, 0] += self.v * tp
-        x_ref[:, 1] += self.amplitude * (np.sin(arg) - np.sin(self.phase))
+        x_ref[:, 1] += np.where(moving, self.amplitude * (np.sin(arg) - np.sin(arg0)), 0.0)
         xd = np.zeros_like(x_ref)
         xdd = np.zeros_like(x_ref)
         xd[:, 0] = np.where(moving, self.v, 0.0)

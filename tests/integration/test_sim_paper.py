@@ -20,7 +20,6 @@ def runs() -> dict[str, dict]:
         "paper-5x5-inverse",
         "paper-5x5-exponential",
         "paper-3x3-heterogeneous",
-        "paper-3x3-heterogeneous-reverse",
         "paper-massive-50x5",
         "massive-50x5-exact-centroid",
     ]
@@ -58,28 +57,13 @@ def test_3x3_heterogeneous_static_phase(runs: dict[str, dict]) -> None:
     assert s["success"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "spec §7's ≈ 1.2 cm is not reproducible with the references travelling along +x: measured 0.121 m RMS "
-        "over 60–180 s, equal to 1e-14 m with an independent implementation of §1–4. Between ≈ 65 and 120 s "
-        "J_u is nearly singular (σ_min ≈ 2e-9) and the per-herder clip saturates; errors reach 0.38 m. Any "
-        "direction between ≈ 30° and 210° gives 1.0–1.6 cm (−x: 1.24 cm, tested below): the reference most "
-        "likely came from another sign convention. See README 'Known gaps'."
-    ),
-)
 def test_3x3_heterogeneous_moving_reference_rms(runs: dict[str, dict]) -> None:
-    assert runs["paper-3x3-heterogeneous"]["tracking_rms_m"] < 0.03
-
-
-def test_3x3_heterogeneous_reverse_moving_reference_rms(runs: dict[str, dict]) -> None:
-    """The same herd with the references travelling along −x: the spec's numbers (static < 5 cm at ≈ 53 s,
-    moving RMS ≈ 1.2 cm, bar < 3 cm)."""
-    s = runs["paper-3x3-heterogeneous-reverse"]
-    assert s["checkpoints"]["53"] == pytest.approx(0.054, abs=0.005)
-    assert s["checkpoints"]["60"] < 0.05
+    """Spec §7 (corrected): the phase of the reference velocity in absolute time, travel along +x, the tracking
+    RMS from 20 s after the switch (80–180 s): bar < 3 cm; the spec's value ≈ 1.6 cm, measured 1.41 cm."""
+    s = runs["paper-3x3-heterogeneous"]
+    assert s["tracking_from_s"] == 80.0
     assert s["tracking_rms_m"] < 0.03
-    assert s["tracking_rms_m"] == pytest.approx(0.012, abs=0.003)
+    assert s["tracking_rms_m"] == pytest.approx(0.0141, abs=0.001)
     assert s["success"] and s["final_error_max_m"] < 0.005
 
 

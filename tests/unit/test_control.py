@@ -98,3 +98,27 @@ def test_damping_keeps_singular_configuration_finite(damping: float) -> None:
     u = np.array([[0.0, 1e-3]])  # a herder almost on top of an evader: J_u nearly singular
     udot = ic_law(model, ICGains(damping=max(damping, 1e-3)), x, u, x + 1, np.zeros_like(x))
     assert np.all(np.isfinite(udot))
+
+
+def test_moving_references_use_the_absolute_time_phase_and_do_not_jump() -> None:
+    """implicit-control.md §4 (corrected): ẏ* = A w cos(w t + φ) with t absolute; x* integrated from the target."""
+    target = np.array([[1.0, 2.0], [0.0, -1.0]])
+    refs = References(
+        target=target,
+        start_s=np.array([60.0, np.inf]),
+        v=np.array([0.05, 0.05]),
+        amplitude=np.array([0.5, 0.5]),
+        w=np.array([0.05, 0.1]),
+        phase=np.array([2 * np.pi, np.pi]),
+    )
+    x60, xd60, _ = refs.at(60.0)
+    np.testing.assert_array_equal(x60, target)  # no jump at the switch
+    assert xd60[0, 1] == pytest.approx(0.5 * 0.05 * np.cos(0.05 * 60.0 + 2 * np.pi))  # mid-period, absolute t
+    t, h = 97.3, 1e-5
+    x, xd, xdd = refs.at(t)
+    fd = (refs.at(t + h)[0] - refs.at(t - h)[0]) / (2 * h)
+    np.testing.assert_allclose(xd, fd, atol=1e-9)  # the velocity is the derivative of the position
+    fdd = (refs.at(t + h)[1] - refs.at(t - h)[1]) / (2 * h)
+    np.testing.assert_allclose(xdd, fdd, atol=1e-8)
+    np.testing.assert_array_equal(x[1], target[1])  # an infinite start never moves
+    assert x[0, 0] == pytest.approx(1.0 + 0.05 * (t - 60.0))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 
@@ -35,7 +36,7 @@ def verdict_table(summary: dict[str, Any]) -> Table:
     )
     errs = ", ".join(f"{e:.3f}" for e in s["final_error_m"])
     t.add_row(
-        f"final {what} errors [m]",
+        escape(f"final {what} errors [m]"),
         errs if len(s["final_error_m"]) <= 10 else f"max {s['final_error_max_m']:.3f}",
     )
     t.add_row("final max error", _fmt(s["final_error_max_m"], " m"))
@@ -59,7 +60,15 @@ def verdict_table(summary: dict[str, Any]) -> Table:
             "estimation RMSE evaders / herders",
             f"{est['rmse_evaders_m']:.3f} m / {est['rmse_herders_m']:.3f} m",
         )
-        t.add_row("estimation converged (RMSE < √R) at", _fmt(est["convergence_time_s"], " s", 2))
+        noise = est.get("noise_std_m")
+        conv = est["convergence_time_s"]
+        t.add_row(
+            "estimate within sensor noise" + (f" (RMSE < √R = {noise:.2f} m)" if noise else ""),
+            "never"
+            if conv is None
+            else f"from t = {conv:.2f} s on, after each round's fusion"
+            + (" (from the first round)" if conv == 0.0 else ""),
+        )
         t.add_row(
             "average NEES (χ² 95 % upper bound)",
             f"{est['nees_mean']:.2f} ({est.get('nees_upper_95', float('nan')):.2f})",
@@ -74,7 +83,7 @@ def verdict_table(summary: dict[str, Any]) -> Table:
         t.add_row(f"event at {ev['t']:g} s", ", ".join(f"{k}={v}" for k, v in ev.items() if k != "t"))
     t.add_row("simulated / wall time", f"{s['sim_time_s']:g} s / {s['wall_time_s']:.2f} s")
     if s.get("real_time_factor"):
-        t.add_row("real-time factor", f"{s['real_time_factor']:.0f}×")
+        t.add_row("real-time factor", f"{s['real_time_factor']:.1f}×")
     return t
 
 

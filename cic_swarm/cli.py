@@ -80,6 +80,21 @@ def _named(option: str, check: Callable[[str], Any], value: str) -> Any:
         raise ConfigError(f"{option}: {e}") from None
 
 
+def _writable_dir(path: Path) -> Path:
+    """``path`` as an output directory, checked before any work is done: created if missing; a ConfigError
+    (exit 2, one line) if it is a file or cannot be written — not a traceback after the whole run."""
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out: {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".cic-swarm-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ConfigError(f"--out: cannot write to {path}: {e.strerror or e}") from None
+    return path
+
+
 def _fail(e: CicError) -> None:
     err_console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
     raise typer.Exit(2)
@@ -109,7 +124,7 @@ def sim(
 
     def go() -> int:
         sc = load_scenario(scenario, seed=seed)
-        out_dir = out or Path("runs") / f"{sc.name}-sim"
+        out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-sim")
         with Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -250,9 +265,13 @@ def up(
     from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
 
     def go() -> int:
+        # every input is checked before anything is created or started
         get_mode(mode)  # an unknown mode is a ConfigError naming the known ones
         sc = load_scenario(scenario, seed=seed)
-        out_dir = out or Path("runs") / f"{sc.name}-{mode}"
+        run_id = {} if run is None else {"run": _named("--run", validate_run, run)}
+        router = router_listen or loopback_endpoint()
+        _named("--router-listen", lambda ep: BusConfig(mode="router", listen=(ep,)), router)
+        out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-{mode}")
         cfg = UpConfig(
             scenario_ref=scenario,
             scenario=sc,
@@ -260,11 +279,8 @@ def up(
             mode=mode,
             seed=seed,
             roster_timeout_s=roster_timeout,
-            **({} if run is None else {"run": _named("--run", validate_run, run)}),
+            **run_id,
         )
-        router = router_listen or loopback_endpoint()
-        # a malformed endpoint fails here, before any child starts
-        _named("--router-listen", lambda ep: BusConfig(mode="router", listen=(ep,)), router)
 
         def make_bus(connect: list[str]) -> Any:
             return ZenohBus(_bus_config("client", None, connect, None, False))
@@ -331,7 +347,7 @@ def world(
             scenario_toml=scenario_text(scenario),
             scenario_source=Path(scenario).name,
             seed=seed,
-            out_dir=str(out or Path("runs") / f"{sc.name}-{run}"),
+            out_dir=str(_writable_dir(out or Path("runs") / f"{sc.name}-{run}")),
             autostart=autostart,
             mode=mode,
             start_timeout_s=start_timeout,

@@ -108,3 +108,14 @@ def test_up_names_bad_run_ids_and_endpoints_by_option_before_starting_anything(t
     r = runner.invoke(app, ["up", "--router-listen", "7447", "--out", str(tmp_path / "y")])
     assert r.exit_code == 2 and "--router-listen:" in r.output
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()  # no child was started
+
+
+def test_an_unusable_out_is_exit_2_before_the_run(tmp_path: Path) -> None:
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    for cmd in (["sim", "paper-5x5-inverse"], ["up", "paper-5x5-inverse"]):
+        r = runner.invoke(app, [*cmd, "--out", str(a_file)])
+        assert r.exit_code == 2 and f"--out: {a_file} exists and is not a directory" in r.output, r.output
+    # a directory that cannot be made (under a file: fails for root too, unlike a permission bit)
+    r = runner.invoke(app, ["sim", "paper-5x5-inverse", "--out", str(a_file / "run")])
+    assert r.exit_code == 2 and f"--out: cannot write to {a_file / 'run'}" in r.output, r.output

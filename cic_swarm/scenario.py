@@ -534,9 +534,18 @@ def load_scenario(name_or_path: str | Path, *, seed: int | None = None) -> Scena
     p = Path(name_or_path)
     text: str
     if p.suffix == ".toml" or p.exists():
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a directory, not a scenario file (a .toml file or an embedded name)")
         if not p.is_file():
             raise ConfigError(f"{p}: no such scenario file")
-        text, source = p.read_text(encoding="utf-8"), p.name
+        try:
+            text, source = p.read_text(encoding="utf-8"), p.name
+        except UnicodeDecodeError as e:
+            raise ConfigError(
+                f"{p}: not a text (UTF-8) TOML file: byte {e.start} is 0x{e.object[e.start]:02x}"
+            ) from None
+        except OSError as e:
+            raise ConfigError(f"{p}: cannot be read: {e.strerror or e}") from None
     else:
         names = embedded_scenarios()
         if str(name_or_path) not in names:

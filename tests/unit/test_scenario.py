@@ -161,3 +161,12 @@ def test_evader_keys_come_from_the_model_declaration() -> None:
     cloud = load_scenario("paper-massive-50x5")
     assert {e.params for e in cloud.evaders} == {(("theta", 1.2),)}
     assert len(cloud.herd_model().models) == 1
+
+
+def test_a_directory_or_a_binary_file_as_the_scenario_says_what_it_is(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="is a directory, not a scenario file"):
+        load_scenario(tmp_path)
+    binary = tmp_path / "blob.toml"
+    binary.write_bytes(b"name = \xff\xfe\x00")
+    with pytest.raises(ConfigError, match=r"blob.toml: not a text \(UTF-8\) TOML file: byte 7 is 0xff"):
+        load_scenario(binary)

@@ -69,7 +69,9 @@ OutOpt = Annotated[
         "--out", "-o", help="Directory for summary.json and timeseries.npz (default: runs/<scenario>-<mode>)."
     ),
 ]
-SeedOpt = Annotated[int | None, typer.Option("--seed", help="Override the scenario's seed.")]
+SeedOpt = Annotated[
+    int | None, typer.Option("--seed", min=0, help="Override the scenario's seed (an integer ≥ 0).")
+]
 
 
 def _named(option: str, check: Callable[[str], Any], value: str) -> Any:

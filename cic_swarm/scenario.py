@@ -565,7 +565,9 @@ def loads_scenario(text: str, source: str = "<string>", *, seed: int | None = No
         raise ConfigError(f"{source}: not valid TOML: {e}") from None
     if seed is not None:
         if seed < 0:
-            raise ConfigError(f"{source}: seed: must be ≥ 0, got {seed}")
+            raise ConfigError(
+                f"the seed override must be ≥ 0, got {seed} (the scenario {source} is not at fault)"
+            )
         data["seed"] = seed
     return parse_scenario(data, source)
 

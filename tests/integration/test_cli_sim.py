@@ -119,3 +119,8 @@ def test_an_unusable_out_is_exit_2_before_the_run(tmp_path: Path) -> None:
     # a directory that cannot be made (under a file: fails for root too, unlike a permission bit)
     r = runner.invoke(app, ["sim", "paper-5x5-inverse", "--out", str(a_file / "run")])
     assert r.exit_code == 2 and f"--out: cannot write to {a_file / 'run'}" in r.output, r.output
+
+
+def test_a_negative_seed_is_blamed_on_the_option_not_the_scenario() -> None:
+    r = runner.invoke(app, ["sim", "--seed", "-1"])
+    assert r.exit_code == 2 and "--seed" in r.output and ".toml" not in r.output

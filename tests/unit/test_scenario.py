@@ -170,3 +170,10 @@ def test_a_directory_or_a_binary_file_as_the_scenario_says_what_it_is(tmp_path: 
     binary.write_bytes(b"name = \xff\xfe\x00")
     with pytest.raises(ConfigError, match=r"blob.toml: not a text \(UTF-8\) TOML file: byte 7 is 0xff"):
         load_scenario(binary)
+
+
+def test_a_negative_seed_override_is_not_blamed_on_the_file() -> None:
+    with pytest.raises(
+        ConfigError, match=r"the seed override must be ≥ 0, got -1 \(the scenario x.toml is not"
+    ):
+        loads_scenario("name = 'x'\n", "x.toml", seed=-1)

@@ -10,6 +10,7 @@ named either by its embedded name or by a path.
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from collections.abc import Mapping
@@ -209,7 +210,11 @@ class _Reader:
         self.used.add(key)
         if key not in self.data:
             if default is ...:
-                raise self.err(key, "missing (required)")
+                typo = difflib.get_close_matches(
+                    key, [k for k in self.data if k not in self.used], n=1, cutoff=0.8
+                )
+                hint = f"; the table has {typo[0]!r}: a typo?" if typo else ""
+                raise self.err(key, "missing (required)" + hint)
             return default
         return self.data[key]
 
@@ -288,7 +293,9 @@ class _Reader:
         extra = sorted(set(self.data) - self.used)
         if extra:
             also = "" if len(extra) == 1 else f" (also: {', '.join(extra[1:])})"
-            raise self.err(extra[0], "unknown key" + also + (f"; {hint}" if hint else ""))
+            near = difflib.get_close_matches(extra[0], sorted(self.used), n=1, cutoff=0.8)
+            mean = f"; did you mean {near[0]!r}?" if near else ""
+            raise self.err(extra[0], "unknown key" + mean + also + (f"; {hint}" if hint else ""))
 
 
 def _point(v: Any, err: Any) -> tuple[float, float]:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from cic_swarm.errors import ConfigError
-from cic_swarm.scenario import embedded_scenarios, load_scenario, loads_scenario
+from cic_swarm.scenario import embedded_scenarios, load_scenario, loads_scenario, scenario_text
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -177,3 +177,14 @@ def test_a_negative_seed_override_is_not_blamed_on_the_file() -> None:
         ConfigError, match=r"the seed override must be ≥ 0, got -1 \(the scenario x.toml is not"
     ):
         loads_scenario("name = 'x'\n", "x.toml", seed=-1)
+
+
+def test_a_typo_in_a_key_is_named_with_a_did_you_mean() -> None:
+    text = scenario_text("paper-5x5-inverse").replace("duration_s", "durration_s")
+    with pytest.raises(
+        ConfigError, match=r"duration_s: missing \(required\); the table has 'durration_s': a typo\?"
+    ):
+        loads_scenario(text, "t.toml")
+    text = scenario_text("paper-5x5-inverse").replace("tolerance_m", "tolerance_m = 0.1\ntolerence_m")
+    with pytest.raises(ConfigError, match=r"tolerence_m: unknown key; did you mean 'tolerance_m'\?"):
+        loads_scenario(text, "t.toml")

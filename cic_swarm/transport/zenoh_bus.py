@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 import threading
 from collections.abc import Callable, Iterable, Sequence
@@ -217,6 +218,14 @@ def _load_file(path: str | Path) -> zenoh.Config:
         raise ConfigError(f"zenoh config file {str(path)!r} is invalid: {exc}") from None
 
 
+_RUST_AT: Final = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
+
+
+def _zerror(exc: BaseException) -> str:
+    """A Zenoh error's text without the Rust source location it ends with (of no use to a user)."""
+    return _RUST_AT.sub("", str(exc))
+
+
 def free_port() -> int:
     """A TCP port that was free on 127.0.0.1 a moment ago (for tests; bind it soon)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -267,9 +276,15 @@ class ZenohBus:
         try:
             self._session = zenoh.open(self._config.to_zenoh())
         except zenoh.ZError as exc:
+            where = f"listen {list(self._config.listen)}, connect {list(self._config.connect)}"
+            check = (
+                "; is a router or a peer of the run listening there? (e.g. `cic-swarm up --router-listen "
+                f"{self._config.connect[0]}`)"
+                if self._config.connect and self._config.mode == "client"
+                else ""
+            )
             raise TransportError(
-                f"cannot open a zenoh {self._config.mode} session (listen {list(self._config.listen)}, "
-                f"connect {list(self._config.connect)}): {exc}"
+                f"cannot open a zenoh {self._config.mode} session ({where}): {_zerror(exc)}{check}"
             ) from None
 
     def __repr__(self) -> str:
@@ -337,7 +352,7 @@ class ZenohBus:
                 try:
                     pub = self._session.declare_publisher(key, congestion_control=cc)
                 except zenoh.ZError as exc:
-                    raise TransportError(f"cannot declare a publisher on {key!r}: {exc}") from None
+                    raise TransportError(f"cannot declare a publisher on {key!r}: {_zerror(exc)}") from None
                 self._publishers[(key, block)] = pub
             return pub
 
@@ -350,7 +365,7 @@ class ZenohBus:
         try:
             pub.put(bytes(payload))
         except zenoh.ZError as exc:
-            raise TransportError(f"publication on {key!r} failed: {exc}") from None
+            raise TransportError(f"publication on {key!r} failed: {_zerror(exc)}") from None
 
     def subscribe(
         self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None
@@ -368,7 +383,7 @@ class ZenohBus:
         try:
             sub = self._session.declare_subscriber(key_expr, handler)
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot subscribe to {key_expr!r}: {exc}") from None
+            raise TransportError(f"cannot subscribe to {key_expr!r}: {_zerror(exc)}") from None
         handle: Subscription[Received] = Subscription(key_expr, inbox, self._undeclarer(sub))
         self._track(handle)
         return handle
@@ -398,7 +413,7 @@ class ZenohBus:
         try:
             q = self._session.declare_queryable(key, callback)
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare a queryable on {key!r}: {exc}") from None
+            raise TransportError(f"cannot declare a queryable on {key!r}: {_zerror(exc)}") from None
         worker = threading.Thread(
             target=self._answer, args=(key, handler, inbox), name=f"queryable {key}", daemon=True
         )
@@ -447,7 +462,7 @@ class ZenohBus:
                 err = reply.err
                 _log.warning("query %r: error reply %r", key, err.payload.to_bytes() if err else None)
         except zenoh.ZError as exc:
-            raise TransportError(f"query {key!r} failed: {exc}") from None
+            raise TransportError(f"query {key!r} failed: {_zerror(exc)}") from None
         return None
 
     def declare_token(self, key: str) -> Token:
@@ -456,7 +471,7 @@ class ZenohBus:
         try:
             token = self._session.liveliness().declare_token(key)
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot declare a liveliness token on {key!r}: {exc}") from None
+            raise TransportError(f"cannot declare a liveliness token on {key!r}: {_zerror(exc)}") from None
         handle = Token(key, self._undeclarer(token))
         self._track(handle)
         return handle
@@ -470,7 +485,7 @@ class ZenohBus:
                 if reply.ok is not None:
                     out.add(str(reply.ok.key_expr))
         except zenoh.ZError as exc:
-            raise TransportError(f"liveliness query {key_expr!r} failed: {exc}") from None
+            raise TransportError(f"liveliness query {key_expr!r} failed: {_zerror(exc)}") from None
         return out
 
     def subscribe_liveliness(
@@ -494,7 +509,7 @@ class ZenohBus:
         try:
             sub = self._session.liveliness().declare_subscriber(key_expr, handler, history=history)
         except zenoh.ZError as exc:
-            raise TransportError(f"cannot subscribe to liveliness of {key_expr!r}: {exc}") from None
+            raise TransportError(f"cannot subscribe to liveliness of {key_expr!r}: {_zerror(exc)}") from None
         handle: Subscription[LivelinessEvent] = Subscription(key_expr, inbox, self._undeclarer(sub))
         self._track(handle)
         return handle

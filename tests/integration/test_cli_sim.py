@@ -124,3 +124,16 @@ def test_an_unusable_out_is_exit_2_before_the_run(tmp_path: Path) -> None:
 def test_a_negative_seed_is_blamed_on_the_option_not_the_scenario() -> None:
     r = runner.invoke(app, ["sim", "--seed", "-1"])
     assert r.exit_code == 2 and "--seed" in r.output and ".toml" not in r.output
+
+
+def test_a_monitor_with_no_router_fails_fast_in_one_line() -> None:
+    import time
+
+    from cic_swarm.transport.zenoh_bus import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    t0 = time.monotonic()
+    r = runner.invoke(app, ["list", "--connect", endpoint])
+    assert time.monotonic() - t0 < 10.0  # (≈ 0.5 s; generous for a loaded machine)
+    assert r.exit_code == 2
+    assert endpoint in r.output and "listening there?" in r.output and ".rs:" not in r.output

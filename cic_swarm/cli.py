@@ -250,6 +250,7 @@ def up(
             help="Endpoint the router child listens on, e.g. tcp/127.0.0.1:7447 (default: a free loopback port).",
         ),
     ] = None,
+    zenoh_config: ZenohConfOpt = None,
     roster_timeout: Annotated[float, typer.Option(help="Seconds to wait for every process to join.")] = 60.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
@@ -281,11 +282,12 @@ def up(
             mode=mode,
             seed=seed,
             roster_timeout_s=roster_timeout,
+            zenoh_config=zenoh_config,
             **run_id,
         )
 
         def make_bus(connect: list[str]) -> Any:
-            return ZenohBus(_bus_config("client", None, connect, None, False))
+            return ZenohBus(_bus_config("client", None, connect, zenoh_config, False))
 
         err_console.print(
             f"[bold]cic-swarm up[/bold] {sc.name}: router + world + {sc.N} herder processes ({mode})"
@@ -429,6 +431,7 @@ MonitorConnect = Annotated[
 @app.command("list")
 def list_cmd(
     connect: MonitorConnect,
+    zenoh_config: ZenohConfOpt = None,
     listen_for: Annotated[float, typer.Option("--for", help="Seconds to listen for statuses.")] = 1.0,
 ) -> None:
     """The roster of every run reachable from ENDPOINT: role, id, run, state, last heard."""
@@ -436,7 +439,7 @@ def list_cmd(
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
-        with ZenohBus(_bus_config("client", None, connect, None, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
             console.print(roster_table(bus, listen_for))
         return 0
 
@@ -447,6 +450,7 @@ def list_cmd(
 def echo(
     key: Annotated[str, typer.Argument(help="A key expression, e.g. 'cic/@v1/RUN/herder/*/status'.")],
     connect: MonitorConnect,
+    zenoh_config: ZenohConfOpt = None,
     count: Annotated[int, typer.Option(min=0, help="Stop after this many messages (0 = no limit).")] = 0,
     timeout: Annotated[float, typer.Option(help="Stop after this many seconds (0 = no limit).")] = 0.0,
 ) -> None:
@@ -455,7 +459,7 @@ def echo(
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
-        with ZenohBus(_bus_config("client", None, connect, None, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
             for line in echo_lines(bus, key, count=count, timeout_s=timeout):
                 typer.echo(line)
         return 0
@@ -467,6 +471,7 @@ def echo(
 def hz(
     key: Annotated[str, typer.Argument(help="A key expression.")],
     connect: MonitorConnect,
+    zenoh_config: ZenohConfOpt = None,
     window: Annotated[float, typer.Option(help="Averaging window [s].")] = 1.0,
     duration: Annotated[float, typer.Option(help="Stop after this many seconds (0 = no limit).")] = 0.0,
 ) -> None:
@@ -475,7 +480,7 @@ def hz(
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
-        with ZenohBus(_bus_config("client", None, connect, None, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
             for line in rate_lines(bus, key, window_s=window, duration_s=duration):
                 typer.echo(line)
         return 0

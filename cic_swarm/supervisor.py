@@ -88,6 +88,7 @@ class UpConfig:
     kill_herder_at_s: tuple[int, float] | None = None  # testing liveness: SIGKILL herder i at sim time t
     count_traffic: bool = False  # benchmarks: subscribe to the whole run and count messages and bytes
     skip_herders: tuple[int, ...] = ()  # testing the roster deadline: herders not to start here
+    zenoh_config: Path | None = None  # a Zenoh JSON5 file for every child (their flags override it)
     python: str = sys.executable
 
 
@@ -138,8 +139,13 @@ class Supervisor:
         self.children.append(child)
         return child
 
+    def _zenoh_file(self) -> list[str]:
+        return (
+            [] if self.cfg.zenoh_config is None else ["--zenoh-config", str(self.cfg.zenoh_config.resolve())]
+        )
+
     def start_router(self) -> None:
-        self._spawn("router", ["router", "--listen", self.router])
+        self._spawn("router", ["router", "--listen", self.router, *self._zenoh_file()])
 
     def open_bus(self, timeout_s: float = 20.0) -> Bus:
         """Our own session on the router, retried until the router child listens (bounded)."""
@@ -159,7 +165,15 @@ class Supervisor:
     def start_children(self) -> None:
         c = self.cfg
         seed = [] if c.seed is None else ["--seed", str(c.seed)]
-        common = ["--run", c.run, "--connect", self.router, "--listen", "tcp/127.0.0.1:0"]
+        common = [
+            "--run",
+            c.run,
+            "--connect",
+            self.router,
+            "--listen",
+            "tcp/127.0.0.1:0",
+            *self._zenoh_file(),
+        ]
         self._spawn("world", ["world", c.scenario_ref, *common, "--out", str(c.out_dir), *seed])
         for i in range(c.scenario.N):
             if i not in c.skip_herders:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -89,3 +91,23 @@ def test_a_herder_missing_after_the_start_grace_is_named() -> None:
     assert w.policy is None
     with pytest.raises(RunError, match=r"herders \[4\] are not alive at the start"):
         w.on_time(w.clock.now() + START_ROSTER_GRACE_S)
+
+
+def test_up_hands_its_zenoh_config_to_every_child(tmp_path: Path) -> None:
+    from cic_swarm.supervisor import Supervisor, UpConfig
+
+    conf = tmp_path / "z.json5"
+    conf.write_text("{}")
+    sc = load_scenario("paper-3x3-heterogeneous")
+    sup = Supervisor(
+        UpConfig(scenario_ref="paper-3x3-heterogeneous", scenario=sc, out_dir=tmp_path, zenoh_config=conf),
+        lambda connect: InMemoryBus(),
+        "tcp/127.0.0.1:7447",
+    )
+    spawned: list[list[str]] = []
+    sup._spawn = lambda role, args: spawned.append(args)  # type: ignore[assignment, method-assign, return-value]
+    sup.start_router()
+    sup.start_children()
+    assert len(spawned) == 1 + 1 + sc.N
+    for args in spawned:
+        assert args[args.index("--zenoh-config") + 1] == str(conf.resolve())

@@ -432,7 +432,9 @@ MonitorConnect = Annotated[
 def list_cmd(
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
-    listen_for: Annotated[float, typer.Option("--for", help="Seconds to listen for statuses.")] = 1.0,
+    listen_for: Annotated[
+        float, typer.Option("--for", help="Seconds to listen for statuses (world: 4 Hz, herders: ≥ 10 Hz).")
+    ] = 0.6,
 ) -> None:
     """The roster of every run reachable from ENDPOINT: role, id, run, state, last heard."""
     from cic_swarm.monitor import roster_table

@@ -19,43 +19,43 @@ from cic_swarm.transport.keys import any_run, run_of
 from cic_swarm.transport.messages import HerderStatus, WorldStatus, decode, to_jsonable
 
 
-def _heard(bus: Bus, listen_s: float, clock: Clock) -> dict[tuple[str, str], tuple[float, str, str]]:
-    """(run, role) → (when, state, host) from the statuses heard within ``listen_s``."""
-    heard: dict[tuple[str, str], tuple[float, str, str]] = {}
-    inbox = EventInbox(clock)
-    with (
-        bus.subscribe(any_run("world/status"), sink=inbox.channel("world")),
-        bus.subscribe(any_run("herder/*/status"), sink=inbox.channel("herder")),
-    ):
-        end = clock.now() + listen_s
-        while (got := inbox.next(end - clock.now())) is not None:
-            key, payload = got[1]
-            run = run_of(key)
-            try:
-                msg = decode(payload, run=run or "")
-            except DecodeError:
-                continue
-            if isinstance(msg, WorldStatus):
-                host = msg.detail.get("host")
-                heard[(msg.run, "world")] = (
-                    clock.now(),
-                    f"{msg.state} t={msg.t:.1f}s",
-                    host if isinstance(host, str) else "",
-                )
-            elif isinstance(msg, HerderStatus):
-                heard[(msg.run, f"herder/{msg.herder}")] = (
-                    clock.now(),
-                    f"k={msg.k} trace(P)={msg.trace_P:.3f}",
-                    msg.host,
-                )
-    return heard
+def _heard(
+    inbox: EventInbox, until: float, clock: Clock, heard: dict[tuple[str, str], tuple[float, str, str]]
+) -> None:
+    """File (run, role) → (when, state, host) from the statuses that come into ``inbox`` until ``until``."""
+    while (got := inbox.next(until - clock.now())) is not None:
+        key, payload = got[1]
+        try:
+            msg = decode(payload, run=run_of(key) or "")
+        except DecodeError:
+            continue
+        if isinstance(msg, WorldStatus):
+            host = msg.detail.get("host")
+            heard[(msg.run, "world")] = (
+                clock.now(),
+                f"{msg.state} t={msg.t:.1f}s",
+                host if isinstance(host, str) else "",
+            )
+        elif isinstance(msg, HerderStatus):
+            heard[(msg.run, f"herder/{msg.herder}")] = (
+                clock.now(),
+                f"k={msg.k} trace(P)={msg.trace_P:.3f}",
+                msg.host,
+            )
 
 
 def roster_table(bus: Bus, listen_s: float = 1.0, clock: Clock | None = None) -> Table:
     """Every live process of every run: role, id, run, state and when it was last heard (statuses)."""
     clock = clock if clock is not None else WallClock()
-    alive = bus.roster(any_run("alive/**"), timeout_s=max(0.5, listen_s))
-    heard = _heard(bus, listen_s, clock)
+    heard: dict[tuple[str, str], tuple[float, str, str]] = {}
+    inbox = EventInbox(clock)
+    until = clock.now() + listen_s
+    with (  # statuses come in while the roster is queried: the whole answer takes about listen_s
+        bus.subscribe(any_run("world/status"), sink=inbox.channel("world")),
+        bus.subscribe(any_run("herder/*/status"), sink=inbox.channel("herder")),
+    ):
+        alive = bus.roster(any_run("alive/**"), timeout_s=min(0.5, listen_s))
+        _heard(inbox, until, clock, heard)
     t = Table(title=f"{len(alive)} live processes")
     for c in ("run", "role", "id", "host", "state", "last heard"):
         t.add_column(c)

@@ -260,7 +260,7 @@ def up(
     timeseries.npz, stops every child. Exit 0 on success, 1 if the herding fails, 2 on bad input or a run
     that cannot complete. Ctrl-C stops everything.
     """
-    from rich.progress import BarColumn, Progress, TextColumn
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from cic_swarm.report import print_verdict
     from cic_swarm.supervisor import UpConfig, run_up
@@ -298,6 +298,7 @@ def up(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
             TextColumn("{task.fields[t]}"),
+            TimeRemainingColumn(),
             console=err_console,
             disable=quiet,
             transient=True,

@@ -145,6 +145,7 @@ class World:
         self._progress_every = max(1, self.K // 100)
         self._truth_every = max(1, round(TRUTH_EVERY_S / self.dt))
         self._truth_key = self.keys.world_truth
+        self._tick_now: Tick | None = None
 
     # -- the reactor ------------------------------------------------------------------------------------
     @property
@@ -302,43 +303,42 @@ class World:
         p = self.plant
         self.rec.record(p.k, p.x, p.u, p.goal)
         if p.k % self._truth_every == 0 or p.k == self.K:
-            x_ref, xd = self._refs_at(p.t)
-            truth = Tick.trusted(
-                run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd
-            )
-            self.ep.publish(self._truth_key, truth)  # monitoring: not counted in comm.messages
+            self.ep.publish(self._truth_key, self._tick())  # monitoring: not counted in comm.messages
 
     def covered(self, k: int) -> bool:
         """Whether every live herder's command for step k is in."""
         return all(k in self.plans.get(i, ()) for i in self.live)
 
+    def _lacks(self, i: int, k: int, statuses: dict[int, HerderStatus] | None) -> bool:
+        """Whether herder i's command for step k (k < K), or its status of round k, is still missing
+        (``statuses``: round k's, or None when k needs none — see :meth:`_statuses_due`)."""
+        return (k < self.K and k not in self.plans.get(i, ())) or (statuses is not None and i not in statuses)
+
+    def _statuses_due(self, k: int) -> dict[int, HerderStatus] | None:
+        return self.round_statuses.get(k, {}) if self.is_round(k) else None
+
     def waiting_for(self, k: int) -> set[int]:
         """Live herders whose command for k (k < K), or whose status of round k, is still missing."""
-        need_cmd, need_status = k < self.K, self.is_round(k)
-        statuses = self.round_statuses.get(k, {})
-        return {
-            i
-            for i in self.live
-            if (need_cmd and k not in self.plans.get(i, ())) or (need_status and i not in statuses)
-        }
+        statuses = self._statuses_due(k)
+        return {i for i in self.live if self._lacks(i, k, statuses)}
 
     def complete(self, k: int) -> bool:
-        """Whether nothing is missing for step k (:meth:`waiting_for` is empty), cheaply: it runs per event."""
-        if k < self.K:
-            plans = self.plans
-            for i in self.live:
-                p = plans.get(i)
-                if p is None or k not in p:
-                    return False
-        if self.is_round(k):
-            statuses = self.round_statuses.get(k)
-            return statuses is not None and self.live <= statuses.keys()
-        return True
+        """Whether :meth:`waiting_for` is empty, without building the set (it runs for every event)."""
+        statuses = self._statuses_due(k)
+        return not any(self._lacks(i, k, statuses) for i in self.live)
+
+    def _tick(self) -> Tick:
+        """The truth of the open step as a Tick, built once per step (the tick and ``world/truth`` share it)."""
+        p, tick = self.plant, self._tick_now
+        if tick is None or tick.k != p.k:
+            x_ref, xd = self._refs_at(p.t)
+            tick = Tick.trusted(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
+            self._tick_now = tick
+        return tick
 
     def publish_tick(self) -> None:
         p = self.plant
-        x_ref, xd = self._refs_at(p.t)
-        tick = Tick.trusted(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
+        tick = self._tick()
         self._tick_sent = self.clock.now()
         self._responded = set()
         self.ep.publish(self.keys.world_tick, tick)

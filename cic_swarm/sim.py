@@ -18,6 +18,7 @@ from cic_swarm.agent.herder import HerderCore, TeamCommand
 from cic_swarm.agent.main import Agent, AgentConfig
 from cic_swarm.agent.main import subscribe as agent_subscribe
 from cic_swarm.core.models import Array
+from cic_swarm.errors import RunError
 from cic_swarm.metrics import Recorder
 from cic_swarm.runtime.clock import Stopwatch, VirtualClock, stopwatch
 from cic_swarm.runtime.endpoint import Endpoint
@@ -54,7 +55,7 @@ class VirtualSwarm:
     def run(self, until_s: float | None = None) -> dict[str, Any]:
         self.runner.run(until_s)
         if self.world.summary is None:
-            raise RuntimeError("the virtual run stopped before the world finished")
+            raise RunError("the virtual run stopped before the world finished")
         return self.world.summary
 
 

@@ -266,6 +266,23 @@ class EstimationRecorder:
             "rmse_evaders_steady_max_m": float(steady.max()),
         }
 
+    def reconverge_rounds(self, events: list[dict[str, Any]], noise_std: float) -> list[dict[str, Any]]:
+        """For every ``herder_rejoined`` (that herder) and ``partition_end`` (every herder) event: how many
+        rounds, from the first round at or after it, until the evader RMSE is below ``noise_std`` again
+        (1 = at once; None = not by the end of the run)."""
+        period = self.round_every * self.scenario.dt_s
+        out = []
+        for ev in events:
+            if ev["event"] not in ("herder_rejoined", "partition_end"):
+                continue
+            r0 = int(np.ceil(ev["t"] / period - 1e-9))
+            rows = self.rmse_x[r0:] if ev["event"] == "partition_end" else self.rmse_x[r0:, [ev["herder"]]]
+            with np.errstate(invalid="ignore"):
+                ok = np.flatnonzero(np.all(~(rows >= noise_std), axis=1) & ~np.all(np.isnan(rows), axis=1))
+            entry = {k: v for k, v in ev.items() if k in ("event", "t", "herder")}
+            out.append({**entry, "rounds": int(ok[0]) + 1 if ok.size else None})
+        return out
+
     def series(self, noise_std: float) -> dict[str, Array]:
         with np.errstate(all="ignore"):
             return {

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from cic_swarm.core.control import ICGains, References
+from cic_swarm.core.faults import FAMILIES, FAULT_KINDS, FaultSpec, NetworkSpec
 from cic_swarm.core.herding import CentroidIC, Controller, ExactCentroidIC, Goal, IndividualIC
 from cic_swarm.core.models import EVADER_MODELS, Array, Cohesion, HerdModel, model_class
 from cic_swarm.errors import ConfigError
@@ -112,6 +113,8 @@ class Scenario:
     herd: HerdSpec = field(default_factory=HerdSpec)
     cohesion: Cohesion | None = None
     checkpoints_s: tuple[float, ...] = ()
+    network: NetworkSpec | None = None
+    faults: tuple[FaultSpec, ...] = ()
     source: str = "<memory>"
 
     @property
@@ -362,6 +365,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         raise top.err("evaders", "at least one evader is required ([[evaders]] or [herd.cloud])")
     herders = _herders(top, evaders)
     cohesion = _cohesion(top)
+    network = _network(top)
+    faults = _faults(top, len(herders), duration)
     top.done()
     s = Scenario(
         name=name,
@@ -377,6 +382,8 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         herd=herd,
         cohesion=cohesion,
         checkpoints_s=checkpoints,
+        network=network,
+        faults=faults,
         source=source,
     )
     _validate_scenario(s)
@@ -515,6 +522,85 @@ def _cohesion(top: _Reader) -> Cohesion | None:
     )
     co.done()
     return cohesion
+
+
+def _network(top: _Reader) -> NetworkSpec | None:
+    """The ``[network]`` table (how links treat gossip, and where said commands and measurements), or None."""
+    nt = top.table("network")
+    if nt is None:
+        return None
+    probability = {"drop": 0.0, "duplicate": 0.0}
+    for key in probability:
+        probability[key] = nt.number(key, 0.0, nonneg=True)
+        if probability[key] >= 1:
+            raise nt.err(key, f"must be a probability below 1, got {probability[key]}")
+    latency = nt.number("latency_ms", 0.0, nonneg=True)
+    jitter = nt.number("jitter_ms", 0.0, nonneg=True)
+    apply_to = nt.raw("apply_to", ["info"])
+    if not isinstance(apply_to, list) or not apply_to or not all(isinstance(a, str) for a in apply_to):
+        raise nt.err("apply_to", f"expected a non-empty list of {', '.join(FAMILIES)}, got {apply_to!r}")
+    for i, family in enumerate(apply_to):
+        if family not in FAMILIES:
+            raise nt.err(f"apply_to[{i}]", f"must be one of {', '.join(FAMILIES)}; got {family!r}")
+    if len(set(apply_to)) != len(apply_to):
+        raise nt.err("apply_to", f"lists a family twice: {apply_to}")
+    nt.done()
+    return NetworkSpec(
+        drop=probability["drop"],
+        latency_ms=latency,
+        jitter_ms=jitter,
+        duplicate=probability["duplicate"],
+        apply_to=tuple(apply_to),
+    )
+
+
+def _faults(top: _Reader, n_herders: int, duration: float) -> tuple[FaultSpec, ...]:
+    """The ``[[faults]]`` array: partitions, kills, restarts, freezes (checked against the herders and the
+    run's duration, and a restart against an earlier kill of the same herder)."""
+    out: list[FaultSpec] = []
+    for ft in top.tables("faults"):
+        kind = ft.string("kind", choices=FAULT_KINDS)
+        at = ft.number("at_s", nonneg=True)
+        if at >= duration:
+            raise ft.err("at_s", f"must be before duration_s={duration}, got {at}")
+        timed = kind in ("partition", "freeze")
+        span = ft.number("duration_s", positive=True) if timed else 0.0
+        herder = None if kind == "partition" else ft.integer("herder", nonneg=True)
+        if herder is not None and herder >= n_herders:
+            raise ft.err("herder", f"must be a herder id below {n_herders}, got {herder}")
+        groups = _groups(ft, n_herders) if kind == "partition" else ()
+        ft.done(f"a {kind} takes {_FAULT_KEYS[kind]}")
+        if kind == "restart" and not any(
+            f.kind == "kill" and f.herder == herder and f.at_s < at for f in out
+        ):
+            raise ft.err(
+                "herder", f"a restart of herder {herder} needs an earlier kill of it ([[faults]] above)"
+            )
+        out.append(FaultSpec(kind=kind, at_s=at, duration_s=span, herder=herder, groups=groups))
+    return tuple(out)
+
+
+_FAULT_KEYS = {
+    "partition": "kind, at_s, duration_s, groups",
+    "kill": "kind, at_s, herder",
+    "restart": "kind, at_s, herder",
+    "freeze": "kind, at_s, duration_s, herder",
+}
+
+
+def _groups(ft: _Reader, n_herders: int) -> tuple[tuple[int, ...], ...]:
+    raw = ft.raw("groups")
+    if not isinstance(raw, list) or len(raw) < 2 or not all(isinstance(g, list) and g for g in raw):
+        raise ft.err("groups", f"expected at least two non-empty lists of herder ids, got {raw!r}")
+    seen: list[int] = []
+    for gi, group in enumerate(raw):
+        for hi, h in enumerate(group):
+            if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h < n_herders:
+                raise ft.err(f"groups[{gi}][{hi}]", f"expected a herder id below {n_herders}, got {h!r}")
+            seen.append(h)
+    if sorted(seen) != list(range(n_herders)):
+        raise ft.err("groups", f"must list every herder 0 … {n_herders - 1} exactly once, got {raw}")
+    return tuple(tuple(g) for g in raw)
 
 
 def _validate_scenario(s: Scenario) -> None:

@@ -85,20 +85,62 @@ def build_swarm(
     world = World(wcfg, scenario, wep, stopwatch=stopwatch, progress=progress)
     world_subscribe(wep)
     team = TeamCommand(scenario) if scenario.estimation is None else None
-    agents = []
-    for i in range(scenario.N):
+
+    def make_agent(i: int, name: str) -> Agent:
         acfg = agent_config(i) if agent_config is not None else AgentConfig(run=wcfg.run, herder=i)
-        ep = Endpoint(net.bus(f"herder-{i}"), wcfg.run, clock)
+        ep = Endpoint(net.bus(name), wcfg.run, clock)
         agent_subscribe(ep, i)
         core = HerderCore(scenario, i, stopwatch=stopwatch, team=team, problems=record_problems)
-        agents.append(Agent(acfg, scenario, ep, core=core))
-    for a in agents:  # declare the roster (tokens stay for the run: the network dies with it)
-        a.ep.bus.declare_token(a.keys.alive_herder(a.i))
+        return Agent(acfg, scenario, ep, core=core)
+
+    agents = [make_agent(i, f"herder-{i}") for i in range(scenario.N)]
+    tokens = {a.i: a.ep.bus.declare_token(a.keys.alive_herder(a.i)) for a in agents}  # the roster
     wbus.declare_token(world.keys.alive_world)
     runner.add(world, wep)
     for a in agents:
         runner.add(a, a.ep)
-    return VirtualSwarm(world, agents, runner, clock, net)
+    swarm = VirtualSwarm(world, agents, runner, clock, net)
+    if any(f.kind != "partition" for f in scenario.faults):
+        world.step_hook = ProcessFaults(swarm, make_agent, tokens)
+    return swarm
+
+
+class ProcessFaults:
+    """The scenario's kills, restarts and freezes, done to the agents of a virtual run when the world's
+    simulated time reaches them (``cic-swarm up`` does them to the processes: SIGKILL, a new process,
+    SIGSTOP/SIGCONT)."""
+
+    def __init__(
+        self, swarm: VirtualSwarm, make_agent: Callable[[int, str], Agent], tokens: dict[int, Any]
+    ) -> None:
+        self.swarm, self.make_agent, self.tokens = swarm, make_agent, tokens
+        self.todo = sorted(
+            [(f.at_s, f.kind, f.herder) for f in swarm.world.sc.faults if f.kind != "partition"]
+            + [(f.end_s, "thaw", f.herder) for f in swarm.world.sc.faults if f.kind == "freeze"],
+            key=lambda a: a[0],
+        )
+        self.current = {a.i: a for a in swarm.agents}
+
+    def __call__(self, world: World) -> None:
+        while self.todo and self.todo[0][0] <= world.plant.t + 1e-9:
+            _t, kind, h = self.todo.pop(0)
+            assert h is not None
+            agent = self.current[h]
+            if kind == "kill":
+                self.tokens.pop(h).close()  # the others see its token go, as when a process dies
+                agent.ep.close()
+                agent.state = "done"
+            elif kind == "restart":
+                fresh = self.make_agent(h, f"herder-{h}-restart")
+                self.swarm.agents.append(fresh)
+                self.current[h] = fresh
+                self.swarm.runner.add(fresh, fresh.ep)
+                self.tokens[h] = fresh.ep.bus.declare_token(fresh.keys.alive_herder(h))
+            elif kind == "freeze":
+                self.swarm.runner.freeze(agent)
+            else:
+                self.swarm.runner.thaw(agent)
+            world.events.append({"t": float(world.plant.t), "event": kind, "herder": h})
 
 
 def run_sim(

@@ -24,6 +24,7 @@ from cic_swarm.core.estimator import (
     make_info_pair,
     neighbours,
     predict,
+    stack,
 )
 from cic_swarm.core.fusion import FusionResult
 from cic_swarm.core.herding import IndividualIC
@@ -33,6 +34,9 @@ from cic_swarm.errors import ConfigError
 from cic_swarm.metrics import FusionRecord
 from cic_swarm.runtime.clock import Stopwatch, stopwatch
 from cic_swarm.scenario import Scenario
+
+REJOIN_STD_M = 10.0
+"""The prior standard deviation, per coordinate, of a herder that rejoins a run (m): about the arena's size."""
 
 INIT_STREAM = 1
 """Child stream of the scenario seed that draws the common initial estimate (see :func:`shared_initial_estimate`)."""
@@ -122,6 +126,18 @@ class HerderCore:
     @property
     def estimating(self) -> bool:
         return self.est is not None
+
+    def rejoin(self) -> None:
+        """Start over as a herder restarted mid-run: its estimate is lost, so it takes the scenario's initial
+        positions with a wide covariance (:data:`REJOIN_STD_M`) as its prior — in the next fusion the
+        neighbours' priors carry the weight — and forgets its fusion warm start."""
+        if self.cfg is None:
+            return
+        xi = stack(self.scenario.x0(), self.scenario.u0())
+        self.est = EstimateState(xi, REJOIN_STD_M**2 * np.eye(xi.size))
+        self._lam_prev = {}
+        self._last = None
+        self._own_fix = None
 
     def snapshot(self) -> EstimateState | None:
         """A copy of the estimate now (a round's prior), to fuse on later (:meth:`fuse`)."""

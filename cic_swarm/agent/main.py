@@ -29,11 +29,12 @@ import numpy as np
 
 from cic_swarm.agent.herder import HerderCore, TeamCommand
 from cic_swarm.core.estimator import EstimateState, nees, stack
+from cic_swarm.core.faults import LinkFaults
 from cic_swarm.core.kalman import InfoPair
 from cic_swarm.core.models import Array
 from cic_swarm.errors import DecodeError, RunError
 from cic_swarm.runtime.clock import Clock, WallClock
-from cic_swarm.runtime.endpoint import Endpoint, Event
+from cic_swarm.runtime.endpoint import Endpoint, Event, Lost
 from cic_swarm.runtime.loop import serve
 from cic_swarm.runtime.modes import AgentPolicy, Timing, get_mode
 from cic_swarm.scenario import Scenario, loads_scenario
@@ -44,6 +45,7 @@ from cic_swarm.transport.messages import (
     Info,
     Limits,
     Measurement,
+    Roster,
     ScenarioDoc,
     Start,
     Stop,
@@ -112,14 +114,20 @@ class Agent:
         self._cmd_key = self.keys.herder_cmd(self.i)
         self._status_key = self.keys.herder_status(self.i)
         endpoint.ignore(self._info_key)  # the own pair comes back (Zenoh delivers locally)
+        endpoint.inject_faults(LinkFaults(scenario.seed, scenario.network, scenario.faults, self.dt), self.i)
         self.host = socket.gethostname()[:64]
         self.state = "starting"  # → running → lingering → done
         self.policy: AgentPolicy | None = None
         self.participants: set[int] = set()
         self.alive: set[int] = set()
         self.world_alive = False
-        self.meas: dict[int, Measurement] = {}
+        self.world_live: set[int] | None = None  # the world's roster (None: none heard yet — everyone)
+        self.rejoined_at: int | None = None  # the tick this herder joined a running run at (a restart)
+        self.start_t0 = 0.0  # the start's wall-clock time (realtime: when step 0 was due)
+        self.skipped_ticks = 0  # stale ticks skipped (realtime: this herder fell behind)
+        self.meas: dict[int, Measurement | None] = {}  # round tick → its measurement (None: lost on the way)
         self.pairs: dict[int, dict[int, Received]] = {}  # round → herder → pair
+        self.lost_pairs: dict[int, set[int]] = {}  # round → herders whose pair the fault layer lost
         self.pending: PendingRound | None = None
         self.early: list[Tick] = []  # ticks that came before this herder saw the whole roster
         self.next_k = 0
@@ -139,6 +147,9 @@ class Agent:
         if isinstance(event, LivelinessEvent):
             self._on_alive(event)
             return
+        if isinstance(event, Lost):
+            self._on_lost(event)
+            return
         _key, msg = event
         if isinstance(msg, Tick):
             self._on_tick(msg)
@@ -151,11 +162,22 @@ class Agent:
                 np.asarray(msg.position),
                 self.clock.now(),
             )
+        elif isinstance(msg, Roster):
+            self.world_live = set(msg.live)
         elif isinstance(msg, Start):
             self._on_start(msg)
         elif isinstance(msg, Stop):
             self.state = "done"
             return
+        self._pump_round()
+
+    def _on_lost(self, lost: Lost) -> None:
+        """A message the (simulated) network lost: the round stops waiting for it."""
+        msg = lost.msg
+        if isinstance(msg, Info):
+            self.lost_pairs.setdefault(msg.round, set()).add(msg.herder)
+        elif isinstance(msg, Measurement) and msg.herder == self.i:
+            self.meas.setdefault(msg.k, None)
         self._pump_round()
 
     def deadline(self) -> float | None:
@@ -184,6 +206,7 @@ class Agent:
         if self.policy is not None:
             return
         self.participants = set(start.herders)
+        self.start_t0 = start.t0
         self.policy = get_mode(start.mode).agent(self.cfg.timing)
         self._check_roster()
 
@@ -201,6 +224,12 @@ class Agent:
     def _check_roster(self) -> None:
         if self.state != "starting" or self.policy is None:
             return
+        if self.world_live is not None and self.i not in self.world_live:  # a run under way without it
+            if self.world_alive and self.early:  # (a restart): it joins at the newest tick
+                tick, self.early = self.early[-1], []
+                self._rejoin(tick)
+                self._on_tick(tick)
+            return
         if not (self.participants <= self.alive and self.world_alive):
             return
         self.state = "running"
@@ -214,10 +243,14 @@ class Agent:
     def _on_tick(self, tick: Tick) -> None:
         if self.state == "starting":
             self.early.append(tick)
+            self._check_roster()
             return
         if self.state != "running" or tick.k < self.next_k:
             return  # a duplicate or stale tick (or one this herder planned ahead)
         assert self.policy is not None
+        if self.policy.stale(self, tick):
+            self.skipped_ticks += 1  # a newer one is behind it: catch up to now, not replay every step
+            return
         self._last_tick = self.clock.now()
         if self.pending is not None:  # a tick while a round is open (the next round's): close it first
             self._close_round()
@@ -226,6 +259,17 @@ class Agent:
         self.processed += 1
         self.policy.on_tick(self, tick)
         self._maybe_linger()
+
+    def _rejoin(self, tick: Tick) -> None:
+        """Join a running run at ``tick``: from a wide prior (the estimate it would have had is lost), with
+        nothing planned; the world takes this herder back at its first command."""
+        log.warning("herder %d: joining the run under way at step %d (t = %.2f s)", self.i, tick.k, tick.t)
+        assert self.policy is not None
+        self.state = "running"
+        self.rejoined_at = tick.k
+        self.next_k = tick.k
+        self.core.rejoin()
+        self._last_tick = self.clock.now()
 
     def _maybe_linger(self) -> None:
         """After the last tick, stay alive (token up) until the world's stop, so it gets every last status."""
@@ -239,6 +283,9 @@ class Agent:
 
     def is_round(self, k: int) -> bool:
         return self._every > 0 and k % self._every == 0
+
+    def wall(self) -> float:
+        return self.clock.wall()
 
     def horizon(self, k: int) -> int:
         return horizon(k, self.K, self._every)
@@ -258,7 +305,8 @@ class Agent:
         if p is None or self.state != "running":
             return
         if p.own is None:
-            if p.tick.k not in self.meas and self.clock.now() < p.deadline:
+            measured = self.world_live is None or self.i in self.world_live  # the world measures its roster
+            if measured and p.tick.k not in self.meas and self.clock.now() < p.deadline:
                 return
             self._send_own_pair(p)
         if self._round_complete(p) or self.clock.now() >= p.deadline:
@@ -285,13 +333,29 @@ class Agent:
         p.t_sent = self.clock.now()
         p.deadline = p.t_sent + p.wait_s
 
-    def _expected(self) -> set[int]:
-        return (self.participants & self.alive) | {self.i}
+    def _wanted(self) -> set[int]:
+        """Whose pairs a round is for: the other participants alive and on the world's roster."""
+        wanted = self.participants & self.alive
+        if self.world_live is not None:
+            wanted &= self.world_live
+        return wanted - {self.i}
+
+    def _expected(self, r: int) -> set[int]:
+        """Whose pairs round r waits for: :meth:`_wanted` but for those the fault layer lost."""
+        return self._wanted() - self.lost_pairs.get(r, set())
+
+    def _forget_before(self, r: int, k: int) -> None:
+        """Drop what is left of rounds before r (stale pairs are never fused) and measurements before k."""
+        for old in [q for q in self.pairs if q < r]:
+            del self.pairs[old]
+        for old in [q for q in self.lost_pairs if q < r]:
+            del self.lost_pairs[old]
+        for old in [q for q in self.meas if q < k]:
+            del self.meas[old]
 
     def _round_complete(self, p: PendingRound) -> bool:
         got = self.pairs.get(p.r, {})
-        alive, i = self.alive, self.i
-        return all(j in got for j in self.participants if j in alive and j != i)
+        return all(j in got for j in self._expected(p.r))
 
     def finish_round(self) -> tuple[int, float | None, float]:
         """Fuse what arrived for the open round on its prior (eq. 10); returns (round, NEES, gossip age ms)."""
@@ -300,18 +364,19 @@ class Agent:
         self.pending = None
         self._closed = p
         got = self.pairs.pop(p.r, {})
-        for old in [q for q in self.pairs if q < p.r]:
-            del self.pairs[old]
-        lacking = sorted(self._expected() - set(got) - {self.i})
+        lost = self.lost_pairs.pop(p.r, set())
+        self._forget_before(p.r, p.tick.k)
+        lacking = sorted(self._wanted() - set(got))
         if lacking:
             self.missed_rounds += 1
-            log.warning(
-                "herder %d: round %d fused without the pairs of herders %s (%.1f ms after its own)",
-                self.i,
-                p.r,
-                lacking,
-                (self.clock.now() - p.t_sent) * 1e3,
-            )
+            if set(lacking) - lost:  # not only pairs the simulated network lost (those are counted there)
+                log.warning(
+                    "herder %d: round %d fused without the pairs of herders %s (%.1f ms after its own)",
+                    self.i,
+                    p.r,
+                    lacking,
+                    (self.clock.now() - p.t_sent) * 1e3,
+                )
         got[self.i] = (p.own, p.position, p.t_sent)  # whatever else claimed this id
         pairs = {j: v[0] for j, v in got.items() if j in self.participants or j == self.i}
         positions = {j: v[1] for j, v in got.items() if j in pairs}
@@ -430,6 +495,7 @@ def subscribe(endpoint: Endpoint, i: int) -> None:
     """A herder's subscriptions (all into its one event stream)."""
     k = endpoint.keys
     endpoint.subscribe(k.world_tick, Tick, tag="tick")
+    endpoint.subscribe(k.world_roster, Roster, tag="roster")
     endpoint.subscribe(k.herder_meas(i), Measurement, tag="meas")
     endpoint.subscribe(k.herders("info"), Info, capacity=65536, tag="info")
     endpoint.subscribe(k.ctl_all, Start, Stop, tag="ctl")

@@ -9,16 +9,26 @@ logs it once per key, and goes on waiting. Nothing that failed validation ever r
 
 Events are ``(key, message)`` pairs for samples and :class:`~cic_swarm.transport.bus.LivelinessEvent` for
 roster changes; processes dispatch them by type.
+
+**The fault layer** (:meth:`Endpoint.inject_faults`, scenario ``[network]`` and partitions) sits here, on the
+receiving side, between the bus and the process: each valid pair, command or measurement meets its link's
+fate (:class:`~cic_swarm.core.faults.LinkFaults`, a function of the seed, the link and the step) — lost, held
+for its latency on the process's clock, or delivered twice. A lost message becomes a :class:`Lost` notice, so
+a process need not wait out a bounded deadline for a message the simulated network has already lost (what
+keeps a lockstep run with 20 % loss at its pace, and equal to ``sim``). Counted per family and cause.
 """
 
 from __future__ import annotations
 
 import collections
+import heapq
+import itertools
 import logging
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self, TypeAlias
 
+from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
@@ -30,14 +40,30 @@ from cic_swarm.transport.bus import (
     Subscription,
 )
 from cic_swarm.transport.keys import Keys
-from cic_swarm.transport.messages import Limits, Message, decode
+from cic_swarm.transport.messages import Command, Info, Limits, Measurement, Message, decode
 
-__all__ = ["Endpoint", "Event"]
+__all__ = ["Endpoint", "Event", "Lost"]
 
 log = logging.getLogger("cic_swarm.endpoint")
 
-Event: TypeAlias = "tuple[str, Message] | LivelinessEvent"
-"""What a process receives: a validated message with the key it came on, or a liveliness change."""
+
+@dataclass(frozen=True)
+class Lost:
+    """A valid message the fault layer lost on its way to this process (``cause``: drop or partition).
+
+    Only simulated faults produce it; a process may use it to stop waiting for that message, never its
+    content."""
+
+    key: str
+    msg: Message
+    cause: str
+
+
+Event: TypeAlias = "tuple[str, Message] | LivelinessEvent | Lost"
+"""What a process receives: a validated message with the key it came on, a liveliness change, or a notice of
+a message the fault layer lost."""
+
+_FAMILY: dict[type[Message], str] = {Info: "info", Command: "cmd", Measurement: "meas"}
 
 
 @dataclass(frozen=True)
@@ -77,6 +103,18 @@ class Endpoint:
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
+        self.faults: LinkFaults | None = None
+        self.me = WORLD
+        self.fault_counts: collections.Counter[str] = collections.Counter()
+        """Messages the fault layer lost, delayed or duplicated, by ``family.what`` (e.g. ``info.drop``)."""
+        self._held: list[tuple[float, int, tuple[str, Message]]] = []
+        self._seq = itertools.count()
+
+    def inject_faults(self, faults: LinkFaults, me: int) -> None:
+        """Put the fault layer between the bus and this process (participant ``me``: a herder id, or
+        :data:`~cic_swarm.core.faults.WORLD`)."""
+        self.faults = faults if faults.active else None
+        self.me = me
 
     # -- declarations -----------------------------------------------------------------------------------
     def subscribe(
@@ -104,17 +142,25 @@ class Endpoint:
     # -- receiving --------------------------------------------------------------------------------------
     def next(self, timeout_s: float) -> Event | None:
         """The next valid event, waiting at most ``timeout_s`` of the clock; ``None`` on timeout."""
-        deadline = self.clock.now() + max(0.0, timeout_s)
+        clock = self.clock
+        deadline = clock.now() + max(0.0, timeout_s)
         while True:
-            got = self.inbox.next(deadline - self.clock.now())
+            if (held := self.release()) is not None:
+                return held
+            until = deadline if not self._held else min(deadline, self._held[0][0])
+            got = self.inbox.next(until - clock.now())
             if got is None:
-                return None
+                if clock.now() >= deadline:
+                    return self.release()
+                continue
             event = self.accept(*got)
             if event is not None:
                 return event
 
     def try_next(self) -> Event | None:
-        """The next valid event already queued, or ``None`` at once."""
+        """The next valid event already queued (or held and due), or ``None`` at once."""
+        if (held := self.release()) is not None:
+            return held
         while True:
             got = self.inbox.try_next()
             if got is None:
@@ -122,6 +168,16 @@ class Endpoint:
             event = self.accept(*got)
             if event is not None:
                 return event
+
+    def held_until(self) -> float | None:
+        """When the next message the fault layer holds is due (``None``: it holds none)."""
+        return self._held[0][0] if self._held else None
+
+    def release(self) -> Event | None:
+        """The oldest held message that is due now, or ``None``."""
+        if self._held and self._held[0][0] <= self.clock.now():
+            return heapq.heappop(self._held)[2]
+        return None
 
     def accept(self, channel: Channel[Any], item: Any) -> Event | None:
         """The event of one sample of ``channel`` — decoded and checked — or None (rejected, ignored)."""
@@ -133,7 +189,7 @@ class Endpoint:
             return None
         if not isinstance(payload, bytes):  # an in-process run hands message objects over, already valid
             if isinstance(payload, route.expect):
-                return key, payload
+                return (key, payload) if self.faults is None else self._through_faults(key, payload)
             self._reject(key, DecodeError(f"unexpected {type(payload).__name__} on {key}", reason="type"))
             return None
         try:
@@ -153,7 +209,30 @@ class Endpoint:
                 key, DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
             )
             return None
-        return key, msg
+        return (key, msg) if self.faults is None else self._through_faults(key, msg)
+
+    def _through_faults(self, key: str, msg: Message) -> Event | None:
+        """The fault layer: the message now, a :class:`Lost` notice, or None (held for its latency)."""
+        family = _FAMILY.get(type(msg))
+        if family is None or self.faults is None:
+            return key, msg
+        sender = WORLD if family == "meas" else msg.herder  # type: ignore[union-attr]
+        if sender == self.me:
+            return key, msg
+        fate = self.faults.fate(family, sender, self.me, msg.k)  # type: ignore[union-attr]
+        if fate.copies == 0:
+            self.fault_counts[f"{family}.{fate.cause}"] += 1
+            return Lost(key, msg, fate.cause)
+        if fate.copies > 1:
+            self.fault_counts[f"{family}.duplicated"] += 1
+        if fate.delay_s <= 0 and fate.copies == 1:
+            return key, msg
+        if fate.delay_s > 0:
+            self.fault_counts[f"{family}.delayed"] += 1
+        due = self.clock.now() + fate.delay_s
+        for _ in range(fate.copies):
+            heapq.heappush(self._held, (due, next(self._seq), (key, msg)))
+        return None
 
     def _key_herder(self, key: str) -> int | None:
         """The herder id of a ``…/herder/<i>/…`` key (remembered per key), or None for any other key."""

@@ -25,7 +25,7 @@ from typing import Any, Protocol, TypeAlias
 from cic_swarm.errors import RunError
 from cic_swarm.runtime.clock import Clock, VirtualClock
 from cic_swarm.runtime.endpoint import Endpoint, Event
-from cic_swarm.transport.bus import Channel, EventInbox, InMemoryNetwork, Sink
+from cic_swarm.transport.bus import Channel, EventInbox, InMemoryNetwork, LivelinessEvent, Sink
 
 __all__ = ["DelayModel", "Process", "VirtualRun", "serve"]
 
@@ -105,6 +105,7 @@ class VirtualRun:
         self._seq = itertools.count()
         self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
         self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
+        self._frozen: set[int] = set()  # id() of processes that handle nothing until thawed
         network.deliver = self._deliver
 
     def add(self, process: Process, endpoint: Endpoint) -> None:
@@ -112,9 +113,17 @@ class VirtualRun:
         self._procs.append((process, endpoint))
         self._targets[endpoint.inbox] = (process, endpoint)
 
+    def freeze(self, process: Process) -> None:
+        """Stop ``process`` as SIGSTOP would: its samples queue in its endpoint's channels (each channel's
+        capacity and drop policy apply), its deadlines wait, until :meth:`thaw`."""
+        self._frozen.add(id(process))
+
+    def thaw(self, process: Process) -> None:
+        self._frozen.discard(id(process))
+
     def _deliver(self, sink: Sink[Any], item: Any, sender: str, receiver: str) -> None:
         """Every sample of the network: to the run's one FIFO now, or (delayed) to the heap of the future."""
-        if self.delay is None:
+        if self.delay is None or isinstance(item, LivelinessEvent):  # roster changes are not delayed
             self._ready.append((sink, item))
             return
         d = self.delay(item[0], item[1], sender, receiver, self.clock.now())
@@ -137,6 +146,9 @@ class VirtualRun:
             process, endpoint = target
             if process.done or sink.closed:
                 continue
+            if self._frozen and id(process) in self._frozen:
+                sink.put(item)
+                continue
             sink.received += 1
             event = endpoint.accept(sink, item)
             if event is not None:
@@ -147,7 +159,13 @@ class VirtualRun:
         """Handle every event ready now and every deadline that has come; whether anything happened."""
         progressed = self._dispatch_ready()
         for process, endpoint in self._procs:
-            while endpoint.inbox and not process.done and (event := endpoint.try_next()) is not None:
+            if self._frozen and id(process) in self._frozen:
+                continue
+            while (
+                (endpoint.inbox or endpoint.held_until() is not None)
+                and not process.done
+                and (event := endpoint.try_next()) is not None
+            ):
                 process.handle(event)
                 progressed = True
             due = None if process.done else process.deadline()
@@ -167,7 +185,13 @@ class VirtualRun:
         while not all(p.done for p, _ in self._procs):
             if self._step_ready():
                 continue
-            times = [d for p, _ in self._procs if not p.done and (d := p.deadline()) is not None]
+            times = [
+                d
+                for p, ep in self._procs
+                if not p.done and id(p) not in self._frozen
+                for d in (p.deadline(), ep.held_until())
+                if d is not None
+            ]
             if self._heap:
                 times.append(self._heap[0].t)
             if not times:

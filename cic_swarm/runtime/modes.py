@@ -7,10 +7,12 @@ when a round is over. The world and the agents expose their step logic (:class:`
 :data:`MODES`; adding one is one :class:`Mode` here and its test.
 
 - ``lockstep``: the world waits (bounded) for every live herder's command for a step — and at a round tick
-  for its status — before integrating; herders fuse a round (bounded wait for the pairs) before commanding.
+  for its status — before integrating (a herder that lets the wait run out is dropped from the roster until
+  its next command, so a frozen or cut-off herder costs the run one wait, not one per step); herders fuse a round (bounded wait for the pairs) before commanding.
   Same seed ⇒ same result, and the same numbers as ``cic-swarm sim`` (which is this mode on a virtual clock).
 - ``realtime``: the world steps on its clock every dt whatever has arrived (a missing command reuses the
-  last); a herder's commands reach past the next round tick, so a round's fusion never delays a command: it
+  last; a world that fell behind its clock integrates on to now and skips the late steps' ticks, a herder
+  that fell behind skips stale ticks to the newest — overload costs steps, not a growing backlog); a herder's commands reach past the next round tick, so a round's fusion never delays a command: it
   is fused on the round's prior when the pairs are in (or at a deadline) and the plan is sent again.
 """
 
@@ -62,7 +64,9 @@ class WorldSteps(Protocol):
     def complete(self, k: int) -> bool: ...
     def publish_tick(self) -> None: ...
     def count_missed(self, herders: set[int], *, log_timeout_s: float | None = None) -> None: ...
+    def lose_silent(self, herders: set[int], why: str) -> None: ...
     def note_tick_lateness(self, seconds: float) -> None: ...
+    def note_skipped_tick(self) -> None: ...
     def integrate(self) -> None: ...
     def close_round(self, k: int) -> None: ...
     def close_all_rounds(self) -> None: ...
@@ -76,7 +80,9 @@ class HerderSteps(Protocol):
     dt: float
     round_every: int
     planned_to: int
+    start_t0: float
 
+    def wall(self) -> float: ...
     def is_round(self, k: int) -> bool: ...
     def horizon(self, k: int) -> int: ...
     def estimating(self) -> bool: ...
@@ -98,6 +104,7 @@ class WorldPolicy(Protocol):
 
 class AgentPolicy(Protocol):
     def begin(self, agent: HerderSteps) -> None: ...
+    def stale(self, agent: HerderSteps, tick: Tick) -> bool: ...
     def on_tick(self, agent: HerderSteps, tick: Tick) -> None: ...
     def on_round_ready(self, agent: HerderSteps, tick: Tick) -> None: ...
 
@@ -106,14 +113,17 @@ class AgentPolicy(Protocol):
 class Timing:
     """The bounded waits of a run (picklable; every value in seconds)."""
 
-    cmd_timeout_s: float = 2.0
-    """lockstep world: wait this long for a herder's command (or round status) before counting a miss."""
+    cmd_timeout_s: float = 3.0
+    """lockstep world: wait this long for a herder's command (or round status) before counting a miss —
+    longer than a herder's round wait, so a herder waiting out a silent neighbour still commands in time."""
     lockstep_round_wait_s: float = 2.0
     """lockstep herder: wait this long for the measurement, then for the neighbours' pairs of a round."""
     realtime_round_wait_s: float = 0.08
     """realtime herder: fuse with what has arrived by then (less than the 0.1 s round)."""
     linger_s: float = 0.25
     """realtime world: after the last tick, how long the last round's statuses may still come in."""
+    realtime_stale_s: float = 0.05
+    """realtime herder: a tick handled this much later than the others were is skipped (a newer one follows)."""
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -149,7 +159,11 @@ class LockstepWorld:
         return self._deadline
 
     def on_time(self, world: WorldSteps, now: float) -> None:
-        world.count_missed(world.waiting_for(world.k), log_timeout_s=self.timeout_s)
+        silent = world.waiting_for(world.k)
+        world.count_missed(silent, log_timeout_s=self.timeout_s)
+        # Waiting for them again at every step would stall the run (a frozen or cut-off herder): step without
+        # them until a command of theirs comes again (the world takes them back then).
+        world.lose_silent(silent, f"sent nothing for {self.timeout_s:g} s")
         self._close(world)
 
     def _close(self, world: WorldSteps) -> None:
@@ -171,6 +185,9 @@ class LockstepAgent:
 
     def begin(self, agent: HerderSteps) -> None:
         pass
+
+    def stale(self, agent: HerderSteps, tick: Tick) -> bool:
+        return False  # every tick is answered: the world waits for it
 
     def on_tick(self, agent: HerderSteps, tick: Tick) -> None:
         if agent.is_round(tick.k):
@@ -209,6 +226,7 @@ class RealtimeWorld:
 
     def __init__(self, timing: Timing) -> None:
         self.linger_s = timing.linger_s
+        self.skip_after_s = timing.realtime_stale_s
         self._k = 0
         self._t_start = 0.0
         self._deadline: float | None = None
@@ -238,7 +256,10 @@ class RealtimeWorld:
             world.integrate()
         world.record_truth()
         if k == world.K or world.is_round(k) or not world.covered(k):
-            world.publish_tick()
+            if now - due > self.skip_after_s and k < world.K:
+                world.note_skipped_tick()  # behind the clock: integrate on to now, tick at the first on time
+            else:
+                world.publish_tick()
         self._k = k + 1
         self._deadline = (
             self._t_start + self._k * world.dt if self._k <= world.K else now + max(world.dt, self.linger_s)
@@ -252,7 +273,17 @@ class RealtimeAgent:
 
     def __init__(self, timing: Timing) -> None:
         self.wait_s = timing.realtime_round_wait_s
+        self.stale_s = timing.realtime_stale_s
         self.wait_steps = 0
+        self._base = math.inf  # the least lateness seen: the clock offset to the world plus the latency
+
+    def stale(self, agent: HerderSteps, tick: Tick) -> bool:
+        """Whether ``tick`` is handled later than its time by more than ``stale_s`` beyond the least lateness
+        seen (which absorbs clock skew and network latency): a herder that fell behind (a loaded machine,
+        a pause) skips its backlog of ticks to the newest, rather than commanding steps already past."""
+        late = agent.wall() - (agent.start_t0 + tick.k * agent.dt)
+        self._base = min(self._base, late)
+        return late - self._base > self.stale_s and tick.k < agent.K
 
     def _end(self, agent: HerderSteps, k: int) -> int:
         return plan_end(k, agent.K, agent.round_every, self.wait_steps)

@@ -690,9 +690,16 @@ class InMemoryNetwork:
             self._cond.notify_all()
 
     def _notify_live(self, key: str, *, alive: bool) -> None:
-        for expr, inbox, _ in self._live_subs:
+        for expr, inbox, owner in self._live_subs:
             if key_intersects(expr, key):
-                inbox.put(LivelinessEvent(key, alive))
+                self._put_live(inbox, owner, LivelinessEvent(key, alive))
+
+    def _put_live(self, inbox: Sink[LivelinessEvent], owner: InMemoryBus, event: LivelinessEvent) -> None:
+        """A roster change, through the :attr:`deliver` hook when there is one (in order with the samples)."""
+        if self.deliver is None:
+            inbox.put(event)
+        else:
+            self.deliver(inbox, event, "", owner.name)
 
     def _roster(self, expr: str) -> set[str]:
         with self._cond:
@@ -706,7 +713,7 @@ class InMemoryNetwork:
             if history:  # atomically with the registration: no event can slip between the two
                 for key in sorted(self._token_count):
                     if key_intersects(expr, key):
-                        inbox.put(LivelinessEvent(key, True))
+                        self._put_live(inbox, owner, LivelinessEvent(key, True))
             self._live_subs.append(entry)
         return functools.partial(self._remove, self._live_subs, entry)
 

@@ -9,6 +9,7 @@ Keys of a run ``R`` (``i`` is a herder index)::
     cic/@v1/R/world/tick           world -> all          Tick: the lockstep clock + true positions
     cic/@v1/R/world/truth          world -> monitors     Tick (same schema; every 0.1 s simulated)
     cic/@v1/R/world/status         world -> monitors     WorldStatus
+    cic/@v1/R/world/roster         world -> all          Roster: the herders the world steps with
     cic/@v1/R/world/scenario       queryable (world)     ScenarioDoc (reply)
     cic/@v1/R/herder/i/meas        world -> i            Measurement
     cic/@v1/R/herder/i/info        i -> all              Info (a core InfoPair and the sender's position)
@@ -133,6 +134,11 @@ class Keys:
     def world_status(self) -> str:
         """``…/world/status``: the world's state for monitors and the CLI."""
         return f"{self._root}/world/status"
+
+    @property
+    def world_roster(self) -> str:
+        """``…/world/roster``: the herders the world steps with (sent when it changes)."""
+        return f"{self._root}/world/roster"
 
     @property
     def world_scenario(self) -> str:

@@ -48,6 +48,7 @@ __all__ = [
     "Limits",
     "Measurement",
     "Message",
+    "Roster",
     "ScenarioDoc",
     "Start",
     "Stop",
@@ -831,6 +832,16 @@ class WorldStatus(_Message):
     detail: Mapping[str, DetailValue] = detail("free-form details (e.g. metrics)", default={})
 
 
+class Roster(_Message):
+    """World -> all: the herders it steps with from step k on — whose commands (and round statuses) it waits
+    for. Sent at the start and whenever it changes (a herder lost, or taken back); herders wait in a round
+    only for the pairs of neighbours it lists."""
+
+    TYPE: ClassVar[str] = "roster"
+    k: int = uint("the control step from which the roster holds")
+    live: Sequence[int] = ids("the live herders")
+
+
 class Start(_Message):
     """CLI -> all: start the run in ``mode`` at wall time ``t0`` with these herders."""
 
@@ -857,10 +868,11 @@ class ScenarioDoc(_Message):
 
 
 Message: TypeAlias = (
-    Tick | Measurement | Info | Command | HerderStatus | WorldStatus | Start | Stop | ScenarioDoc
+    Tick | Measurement | Info | Command | HerderStatus | WorldStatus | Roster | Start | Stop | ScenarioDoc
 )
 MESSAGE_TYPES: Final[Mapping[str, type[Message]]] = {
-    c.TYPE: c for c in (Tick, Measurement, Info, Command, HerderStatus, WorldStatus, Start, Stop, ScenarioDoc)
+    c.TYPE: c
+    for c in (Tick, Measurement, Info, Command, HerderStatus, WorldStatus, Roster, Start, Stop, ScenarioDoc)
 }
 
 _M = TypeVar("_M", bound=_Message)

@@ -14,6 +14,7 @@ last; lost herders stand still).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import socket
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from cic_swarm.core.estimator import stack
+from cic_swarm.core.faults import FAMILIES, WORLD, LinkFaults
 from cic_swarm.core.fusion import SUPPORT_TOL
 from cic_swarm.core.models import Array
 from cic_swarm.errors import RunError
@@ -37,7 +39,7 @@ from cic_swarm.metrics import (
     write_outputs,
 )
 from cic_swarm.runtime.clock import Clock, Stopwatch, WallClock, stopwatch
-from cic_swarm.runtime.endpoint import Endpoint, Event
+from cic_swarm.runtime.endpoint import Endpoint, Event, Lost
 from cic_swarm.runtime.loop import serve
 from cic_swarm.runtime.modes import Timing, WorldPolicy, get_mode
 from cic_swarm.scenario import Scenario, loads_scenario
@@ -48,6 +50,7 @@ from cic_swarm.transport.messages import (
     Info,
     Limits,
     Measurement,
+    Roster,
     ScenarioDoc,
     Start,
     Stop,
@@ -92,9 +95,13 @@ class Counters:
     messages: int = 0
     missed_commands: int = 0
     late_commands: int = 0
+    skipped_ticks: int = 0
     lateness_ms: list[float] = field(default_factory=list)
     tick_lateness_ms: list[float] = field(default_factory=list)
     gossip_age_ms: list[float] = field(default_factory=list)
+    faults: collections.Counter[str] = field(default_factory=collections.Counter)
+    """What the fault layer did, by ``family.what`` — every receiver's, counted here with the same fate
+    function (the world hears every pair and sends every measurement)."""
 
 
 class World:
@@ -120,13 +127,17 @@ class World:
         self.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
+        self.link_faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, scenario.dt_s)
+        endpoint.inject_faults(self.link_faults, WORLD)
+        self.step_hook: Callable[[World], None] | None = None
+        """Called after every integrated step (``sim`` schedules its process faults with it)."""
         self.rec = Recorder(scenario)
         self.erec = EstimationRecorder(scenario, self.plant.round_every) if scenario.estimation else None
         self.count = Counters()
         self.alive: set[int] = set()
         self.live: set[int] = set()  # herders taking part (started and not lost)
         self.last_cmd: dict[int, Array] = {}
-        self.plans: dict[int, dict[int, Array]] = {}  # herder → step → u̇ (commands received ahead)
+        self.plans: dict[int, dict[int, Array | None]] = {}  # herder → step → u̇ (None: lost on the way)
         self.events: list[dict[str, Any]] = []
         self.fusion: list[FusionRecord] = []
         self.agent_rejected: dict[int, int] = {}
@@ -137,6 +148,7 @@ class World:
         self.policy: WorldPolicy | None = None
         self.summary: dict[str, Any] | None = None
         self._responded: set[int] = set()  # herders whose command came since the last tick
+        self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
         self._tick_sent = 0.0
         self._start: Start | None = None
         self._start_deadline = self.clock.now() + config.start_timeout_s
@@ -155,14 +167,18 @@ class World:
     def handle(self, event: Event) -> None:
         if isinstance(event, LivelinessEvent):
             self._on_liveness(event)
+        elif isinstance(event, Lost):
+            self._on_lost(event)
         else:
             _key, msg = event
+            if isinstance(msg, Command | HerderStatus | Info):
+                self._heard.add(msg.herder)
             if isinstance(msg, Command):
                 self._on_command(msg)
             elif isinstance(msg, HerderStatus):
                 self._on_status(msg)
             elif isinstance(msg, Info):
-                self.count.messages += 1  # information pairs are only validated and counted here
+                self._on_info(msg)
             elif isinstance(msg, Start):
                 self._on_start(msg)
             elif isinstance(msg, Stop):
@@ -199,14 +215,14 @@ class World:
             return
         if ev.alive:
             self.alive.add(i)
+            if self.policy is not None and self._start is not None and i in self._start.herders:
+                if i not in self.live:  # a restarted herder: the roster without it says it is late, the start
+                    self._publish_roster()  # lets it join; the world takes it back at its first command
+                    self.ep.publish(self.keys.ctl_start, self._start, block=True)
         else:
             self.alive.discard(i)
             if i in self.live:
-                self.live.discard(i)
-                self.events.append({"t": float(self.plant.t), "event": "herder_lost", "herder": i})
-                log.warning(
-                    "herder %d left the roster at t = %.2f s; holding its body still", i, self.plant.t
-                )
+                self.lose({i}, "left the roster")
         self._begin_if_ready()
         if self.cfg.autostart and self._start is None and set(range(self.sc.N)) <= self.alive:
             mode = get_mode(self.cfg.mode)
@@ -239,6 +255,7 @@ class World:
         self._responded = set(self.live)  # commands before the first tick are not timed
         self._t0 = self.stopwatch()
         self.policy = mode.world(self.cfg.timing)
+        self._publish_roster()
         self.policy.begin(self, start)
 
     def _on_stop(self, stop: Stop) -> None:
@@ -254,9 +271,9 @@ class World:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the
         last tick to each herder's next command) and lateness. A command that starts before the open step
         arrived late: it is counted, and only its rows from the open step on are kept."""
-        if c.herder not in self.live:
-            return
         k = self.plant.k
+        if c.herder not in self.live and not self._rejoins(c):
+            return
         if c.k < k:
             self.count.late_commands += 1
         else:
@@ -271,6 +288,71 @@ class World:
                 plan[j] = row
         for j in range(c.k, k):
             plan.pop(j, None)
+
+    def _rejoins(self, c: Command) -> bool:
+        """A command of a herder of the run that is not live (lost, frozen, restarted): it is back in the loop,
+        so it is taken back (if alive) — its rows for steps already closed are dropped as any late ones, and
+        from the next step on the world waits for it again."""
+        start = self._start
+        if start is None or c.herder not in start.herders or c.herder not in self.alive:
+            return False
+        if self.plant.k >= self.K:
+            return False
+        self.live.add(c.herder)
+        self.events.append({"t": float(self.plant.t), "event": "herder_rejoined", "herder": c.herder})
+        log.warning("herder %d is back at t = %.2f s; moving its body again", c.herder, self.plant.t)
+        self._publish_roster()
+        return True
+
+    def _on_lost(self, lost: Lost) -> None:
+        """A message the fault layer lost (simulated): a command's steps are marked lost — the world reuses
+        the herder's last command there instead of waiting for it; a pair is counted like a received one."""
+        msg = lost.msg
+        if isinstance(msg, Info):
+            self._on_info(msg)
+        elif isinstance(msg, Command) and msg.herder in self.live:
+            self.count.messages += 1  # (its loss is counted by this world's fault layer)
+            plan = self.plans.setdefault(msg.herder, {})
+            for j in range(max(msg.k, self.plant.k), msg.k + msg.steps):
+                plan.setdefault(j, None)
+
+    def _on_info(self, msg: Info) -> None:
+        """Information pairs are only validated and counted here, with what the fault layer does to each
+        on its way to every other live herder (the receivers' own fate function: the same counts)."""
+        self.count.messages += 1
+        if self.link_faults.active:
+            for i in self.live:
+                if i != msg.herder:
+                    self._count_fate("info", msg.herder, i, msg.k)
+
+    def _count_fate(self, family: str, sender: int, receiver: int, k: int) -> None:
+        fate = self.link_faults.fate(family, sender, receiver, k)
+        what = fate.cause or ("duplicated" if fate.copies > 1 else "delayed" if fate.delay_s > 0 else "")
+        if what:
+            self.count.faults[f"{family}.{what}"] += 1
+        if fate.copies > 1 and fate.delay_s > 0:
+            self.count.faults[f"{family}.delayed"] += 1
+
+    def lose_silent(self, herders: set[int], why: str) -> None:
+        """:meth:`lose` those of ``herders`` that sent nothing at all since the last tick (one that sent its
+        pair is alive, and waiting for a neighbour's)."""
+        self.lose(herders - self._heard, why)
+
+    def lose(self, herders: set[int], why: str) -> None:
+        """Stop stepping with ``herders`` (their bodies stand still) until a command of theirs comes again."""
+        herders = herders & self.live
+        if not herders:
+            return
+        self.live -= herders
+        for i in sorted(herders):
+            self.events.append({"t": float(self.plant.t), "event": "herder_lost", "herder": i})
+            log.warning("herder %d %s at t = %.2f s; holding its body still", i, why, self.plant.t)
+        self._publish_roster()
+
+    def _publish_roster(self) -> None:
+        self.ep.publish(
+            self.keys.world_roster, Roster(run=self.cfg.run, k=self.plant.k, live=sorted(self.live))
+        )
 
     def _on_status(self, st: HerderStatus) -> None:
         self.agent_rejected[st.herder] = max(self.agent_rejected.get(st.herder, 0), st.rejected)
@@ -341,6 +423,7 @@ class World:
         tick = self._tick()
         self._tick_sent = self.clock.now()
         self._responded = set()
+        self._heard = set()
         self.ep.publish(self.keys.world_tick, tick)
         self.count.messages += 1
         if p.is_round():
@@ -349,6 +432,8 @@ class World:
                 m = Measurement.trusted(run=self.cfg.run, k=p.k, herder=i, indices=idx, z=z, R=float(R))
                 self.ep.publish(self.keys.herder_meas(i), m)
                 self.count.messages += 1
+                if self.link_faults.active:
+                    self._count_fate("meas", WORLD, i, p.k)
 
     def _refs_at(self, t: float) -> tuple[Array, Array]:
         _y, ref, yd, _ydd = self.plant.goal.outputs(self.plant.x, t)
@@ -368,6 +453,9 @@ class World:
     def note_tick_lateness(self, seconds: float) -> None:
         self.count.tick_lateness_ms.append(seconds * 1e3)
 
+    def note_skipped_tick(self) -> None:
+        self.count.skipped_ticks += 1
+
     def integrate(self) -> None:
         """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
         k = self.plant.k
@@ -380,6 +468,8 @@ class World:
                 udot[i] = c
                 self.last_cmd[i] = c
         self.plant.step(udot)  # lost herders (and never-heard ones) stand still
+        if self.step_hook is not None:
+            self.step_hook(self)
         self._status("running")
         if self.progress is not None and k % self._progress_every == 0:
             self.progress(k, self.K)
@@ -441,6 +531,7 @@ class World:
             "runtime": {
                 "missed_commands": c.missed_commands,
                 "late_commands": c.late_commands,
+                "skipped_ticks": c.skipped_ticks,
                 "command_latency_ms_p50": _pct(c.lateness_ms, 50),
                 "command_latency_ms_p99": _pct(c.lateness_ms, 99),
                 "tick_lateness_ms_p50": _pct(c.tick_lateness_ms, 50),
@@ -450,14 +541,51 @@ class World:
                 "gossip_age_ms_p99": _pct(c.gossip_age_ms, 99),
             },
         }
+        events = sorted(self.events + self._scheduled_events(), key=lambda e: e["t"])
+        extra["faults"] = self._fault_summary(events)
         est = self.sc.estimation
         if self.erec is not None and est is not None:
-            extra["estimation"] = self.erec.summary(float(np.sqrt(est.R)), 2 * (self.sc.M + self.sc.N))
+            noise = float(np.sqrt(est.R))
+            extra["estimation"] = self.erec.summary(noise, 2 * (self.sc.M + self.sc.N))
+            extra["estimation"]["reconverge_rounds"] = self.erec.reconverge_rounds(events, noise)
             extra["fusion"] = fusion_summary(est.solver, est.fusion, self.fusion)
             extra["linearisation"] = est.linearisation
         s = summarize(self.rec, mode=self.mode, wall_time_s=wall, extra=extra)
-        s["events"] = sorted(s["events"] + self.events, key=lambda e: e["t"])
+        s["events"] = sorted(s["events"] + events, key=lambda e: e["t"])
         return s
+
+    def _scheduled_events(self) -> list[dict[str, Any]]:
+        """The scenario's partitions that began (and ended) within the run, as events."""
+        out: list[dict[str, Any]] = []
+        for f in self.sc.faults:
+            if f.kind != "partition":
+                continue
+            groups = [list(g) for g in f.groups]
+            out.append({"t": f.at_s, "event": "partition_start", "groups": groups})
+            if f.end_s <= self.sc.duration_s:
+                out.append({"t": f.end_s, "event": "partition_end", "groups": groups})
+        return out
+
+    def _fault_summary(self, events: list[dict[str, Any]]) -> dict[str, Any]:
+        """``faults.*``: what the fault layer did per family, who was lost and taken back, and the rounds
+        fused without every neighbour's pair."""
+        counts = collections.Counter(self.count.faults)
+        counts.update({k: v for k, v in self.ep.fault_counts.items() if k.startswith("cmd.")})
+        table = {
+            what: {fam: counts.get(f"{fam}.{key}", 0) for fam in FAMILIES}
+            for what, key in (
+                ("dropped", "drop"),
+                ("partitioned", "partition"),
+                ("delayed", "delayed"),
+                ("duplicated", "duplicated"),
+            )
+        }
+        return {
+            **table,
+            "herders_lost": sum(1 for e in events if e["event"] == "herder_lost"),
+            "herders_rejoined": sum(1 for e in events if e["event"] == "herder_rejoined"),
+            "rounds_without_every_neighbour": sum(self.agent_missed_rounds.values()),
+        }
 
     def series(self) -> dict[str, Array]:
         """The estimation time series for timeseries.npz (empty without estimation)."""

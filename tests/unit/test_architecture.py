@@ -399,6 +399,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "cic_swarm.transport",
         "cic_swarm.errors",
         "cic_swarm.core.errors",
+        "cic_swarm.core.faults",  # the endpoint's fault layer applies the core's (pure) fault model
     ),
     "cic_swarm.scenario": ("cic_swarm.core", "cic_swarm.errors"),
     "cic_swarm.scenarios": (),

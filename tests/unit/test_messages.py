@@ -35,6 +35,7 @@ from cic_swarm.transport.messages import (
     Limits,
     Measurement,
     Message,
+    Roster,
     ScenarioDoc,
     Start,
     Stop,
@@ -126,6 +127,7 @@ def all_messages(rng: np.random.Generator) -> list[Message]:
             RUN, k=100, t=1.0, state="running", detail={"error_max_m": 0.3, "note": "ok", "settle": None}
         ),
         WorldStatus(RUN, k=0, t=0.0, state="waiting"),
+        Roster(RUN, k=120, live=[1, 0]),
         Start(RUN, mode="lockstep", t0=1_700_000_000.5, herders=[0, 1]),
         Stop(RUN, reason="done: success"),
         ScenarioDoc(RUN, toml='name = "x"\nseed = 0\n'),

@@ -143,6 +143,7 @@ def cases() -> dict[str, wire.Message]:
         ),
         "start_lockstep": wire.Start(RUN, mode="lockstep", t0=1_700_000_000.5, herders=[0, 1]),
         "start_realtime": wire.Start(RUN, mode="realtime", t0=0, herders=[4, 2, 0]),
+        "roster": wire.Roster(RUN, k=120, live=[0, 2, 4]),  # added in v1 after the rewrite (roster changes)
         "stop": wire.Stop(RUN, reason="done: success"),
         "stop_empty": wire.Stop(RUN, reason=""),
         "scenario": wire.ScenarioDoc(RUN, toml='name = "x"\nseed = 0\n\n[herders]\ncount = 2 # é\n'),

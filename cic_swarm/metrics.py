@@ -129,6 +129,7 @@ def summarize(
         "herders": s.N,
         "evaders": s.M,
         "sim_time_s": sim_time,
+        "dt_s": s.dt_s,
         "wall_time_s": wall_time_s,
         "real_time_factor": sim_time / wall_time_s if wall_time_s > 0 else None,
         "success": bool(np.all(final < s.tolerance_m)),

@@ -79,12 +79,53 @@ def verdict_table(summary: dict[str, Any]) -> Table:
             "fusion",
             f"{fus['objective']} via {fus['solver']}: gap ≤ {fus['gap_max']:.1e}, median {fus['solve_ms_median']:.2f} ms",
         )
+    _fault_rows(t, s)
     for ev in s.get("events", []):
         t.add_row(f"event at {ev['t']:g} s", ", ".join(f"{k}={v}" for k, v in ev.items() if k != "t"))
     t.add_row("simulated / wall time", f"{s['sim_time_s']:g} s / {s['wall_time_s']:.2f} s")
     if s.get("real_time_factor"):
         t.add_row("real-time factor", f"{s['real_time_factor']:.1f}×")
     return t
+
+
+def _fault_rows(t: Table, s: dict[str, Any]) -> None:
+    """What the network and the processes did to the run: fault counts, herders lost and taken back, rounds
+    fused without every neighbour, and in realtime the commands that missed their step (overload)."""
+    faults = s.get("faults") or {}
+    parts = []
+    for what in ("dropped", "partitioned", "delayed", "duplicated"):
+        counts = {fam: n for fam, n in (faults.get(what) or {}).items() if n}
+        if counts:
+            parts.append(f"{what} " + ", ".join(f"{n} {fam}" for fam, n in counts.items()))
+    if parts:
+        t.add_row("network faults (messages)", "; ".join(parts))
+    if faults.get("herders_lost") or faults.get("herders_rejoined"):
+        back = {
+            (e["herder"], e["t"]): e.get("rounds")
+            for e in s.get("estimation", {}).get("reconverge_rounds", [])
+        }
+        lines = []
+        for e in s.get("events", []):
+            if e["event"] == "herder_lost":
+                lines.append(f"herder {e['herder']} lost at {e['t']:g} s")
+            elif e["event"] == "herder_rejoined":
+                r = back.get((e["herder"], e["t"]))
+                again = "" if r is None else f" (estimate within √R after {r} round{'s' if r != 1 else ''})"
+                lines.append(f"herder {e['herder']} back at {e['t']:g} s{again}")
+        t.add_row("herders lost / taken back", "; ".join(lines))
+    if faults.get("rounds_without_every_neighbour"):
+        t.add_row("rounds fused without every neighbour", str(faults["rounds_without_every_neighbour"]))
+    rt = s.get("runtime") or {}
+    if s.get("mode") == "realtime" and s.get("sim_time_s"):
+        expected = max(1, round(s["sim_time_s"] / s.get("dt_s", 0.01)) * s["herders"])
+        missed = rt.get("missed_commands", 0)
+        share = missed / expected
+        line = f"{missed} of {expected} commands missed their step ({100 * share:.1f} %)"
+        if rt.get("skipped_ticks"):
+            line += f", {rt['skipped_ticks']} ticks skipped by a late world"
+        if share > 0.01:
+            line = f"[red]overload[/red]: {line} — the machine could not keep up; the verdict reflects it"
+        t.add_row("realtime", line)
 
 
 def print_verdict(summary: dict[str, Any], console: Console | None = None) -> None:

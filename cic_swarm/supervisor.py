@@ -86,6 +86,7 @@ class UpConfig:
     roster_timeout_s: float = 60.0
     run_timeout_s: float | None = None  # default: generous multiple of the scenario duration
     kill_herder_at_s: tuple[int, float] | None = None  # testing liveness: SIGKILL herder i at sim time t
+    # (the scenario's [[faults]] kills, restarts and freezes are done to the processes too: ProcessFaults)
     count_traffic: bool = False  # benchmarks: subscribe to the whole run and count messages and bytes
     skip_herders: tuple[int, ...] = ()  # testing the roster deadline: herders not to start here
     zenoh_config: Path | None = None  # a Zenoh JSON5 file for every child (their flags override it)
@@ -119,6 +120,13 @@ class Supervisor:
         self.interrupted = False
         self.started = False
         self.events: list[dict[str, Any]] = []
+        self.frozen: set[int] = set()  # PIDs stopped by a freeze (continued before any stop)
+        faults = [(f.at_s, f.kind, f.herder) for f in cfg.scenario.faults if f.kind != "partition"]
+        faults += [(f.end_s, "thaw", f.herder) for f in cfg.scenario.faults if f.kind == "freeze"]
+        if cfg.kill_herder_at_s is not None:
+            faults.append((cfg.kill_herder_at_s[1], "kill", cfg.kill_herder_at_s[0]))
+        self.faults = sorted(faults, key=lambda f: f[0])
+        """Process faults still to do: (simulated time, kill | restart | freeze | thaw, herder)."""
 
     # -- children ---------------------------------------------------------------------------------------
     def _spawn(self, role: str, args: list[str]) -> Child:
@@ -162,10 +170,9 @@ class Supervisor:
                     ) from None
                 clock.sleep_until(clock.now() + 0.1)
 
-    def start_children(self) -> None:
+    def _common_args(self) -> list[str]:
         c = self.cfg
-        seed = [] if c.seed is None else ["--seed", str(c.seed)]
-        common = [
+        return [
             "--run",
             c.run,
             "--connect",
@@ -173,11 +180,18 @@ class Supervisor:
             "--listen",
             "tcp/127.0.0.1:0",
             *self._zenoh_file(),
+            *([] if c.seed is None else ["--seed", str(c.seed)]),
         ]
-        self._spawn("world", ["world", c.scenario_ref, *common, "--out", str(c.out_dir), *seed])
+
+    def _spawn_herder(self, i: int, role: str) -> Child:
+        return self._spawn(role, ["agent", *self._common_args(), "--id", str(i)])
+
+    def start_children(self) -> None:
+        c = self.cfg
+        self._spawn("world", ["world", c.scenario_ref, *self._common_args(), "--out", str(c.out_dir)])
         for i in range(c.scenario.N):
             if i not in c.skip_herders:
-                self._spawn(f"herder-{i}", ["agent", *common, "--id", str(i), *seed])
+                self._spawn_herder(i, f"herder-{i}")
 
     def _check_children(self) -> None:
         """A child that failed is an error — except a herder after the start (a lost robot: the run goes on)."""
@@ -201,6 +215,8 @@ class Supervisor:
         alive = [ch for ch in self.children if ch.proc.poll() is None]
         for ch in alive:
             with contextlib.suppress(ProcessLookupError):
+                if ch.proc.pid in self.frozen:
+                    ch.proc.send_signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
                 ch.proc.send_signal(signal.SIGTERM)
         deadline = self.clock.now() + grace_s
         for ch in alive:
@@ -257,6 +273,10 @@ class Supervisor:
                 if self.traffic_sub is not None:
                     self._count_traffic()
                     summary["traffic"] = dict(self.traffic)
+                if self.events:  # the process faults done, beside the world's events (and in summary.json)
+                    summary["events"] = sorted(summary["events"] + self.events, key=lambda e: e["t"])
+                    path = c.out_dir / "summary.json"
+                    path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
                 return summary
 
     def _count_traffic(self) -> None:
@@ -270,7 +290,6 @@ class Supervisor:
         clock = self.clock
         limit = c.run_timeout_s or max(120.0, 20.0 * c.scenario.duration_s)
         deadline = clock.now() + limit
-        killed = False
         last_seen = clock.now()
         while clock.now() < deadline:
             got = status_sub.recv(0.2)
@@ -284,9 +303,7 @@ class Supervisor:
                     continue
                 if progress:
                     progress(st.t, c.scenario.duration_s, st.state)
-                if c.kill_herder_at_s and not killed and st.t >= c.kill_herder_at_s[1]:
-                    self.kill_herder(c.kill_herder_at_s[0])
-                    killed = True
+                self.do_faults(st.t)
                 if st.state == "done":
                     break
                 if st.state == "failed":
@@ -310,10 +327,32 @@ class Supervisor:
         summary: dict[str, Any] = json.loads(summary_path.read_text(encoding="utf-8"))
         return summary
 
-    def kill_herder(self, i: int) -> None:
-        ch = next(ch for ch in self.children if ch.role == f"herder-{i}")
-        ch.proc.kill()  # SIGKILL, as a robot that dies
-        self.events.append({"event": "killed", "herder": i})
+    def do_faults(self, t: float) -> None:
+        """The process faults due by simulated time ``t`` (the world's status): SIGKILL (a robot that dies), a
+        fresh ``agent`` process with the same id (it rejoins), SIGSTOP and SIGCONT (a frozen robot)."""
+        while self.faults and self.faults[0][0] <= t + 1e-9:
+            _at, kind, i = self.faults.pop(0)
+            assert i is not None
+            herder = self._herder(i)
+            if kind == "restart":
+                self._spawn_herder(
+                    i, f"herder-{i}-restart{sum(1 for e in self.events if e['event'] == kind)}"
+                )
+            elif herder is not None and herder.proc.poll() is None:
+                if kind == "kill":
+                    herder.proc.kill()
+                elif kind == "freeze":
+                    herder.proc.send_signal(signal.SIGSTOP)
+                    self.frozen.add(herder.proc.pid)
+                else:
+                    herder.proc.send_signal(signal.SIGCONT)
+                    self.frozen.discard(herder.proc.pid)
+            self.events.append({"t": float(t), "event": kind, "herder": i})
+
+    def _herder(self, i: int) -> Child | None:
+        """The newest process of herder i."""
+        mine = [ch for ch in self.children if ch.role == f"herder-{i}" or ch.role.startswith(f"herder-{i}-")]
+        return mine[-1] if mine else None
 
 
 def run_up(

@@ -114,7 +114,8 @@ class Agent:
         self._cmd_key = self.keys.herder_cmd(self.i)
         self._status_key = self.keys.herder_status(self.i)
         endpoint.ignore(self._info_key)  # the own pair comes back (Zenoh delivers locally)
-        endpoint.inject_faults(LinkFaults(scenario.seed, scenario.network, scenario.faults, self.dt), self.i)
+        faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, self.dt)
+        endpoint.inject_faults(faults, self.i, ("info", "meas"))
         self.host = socket.gethostname()[:64]
         self.state = "starting"  # → running → lingering → done
         self.policy: AgentPolicy | None = None

@@ -107,14 +107,17 @@ class Endpoint:
         self.me = WORLD
         self.fault_counts: collections.Counter[str] = collections.Counter()
         """Messages the fault layer lost, delayed or duplicated, by ``family.what`` (e.g. ``info.drop``)."""
+        self._families: frozenset[str] = frozenset()
         self._held: list[tuple[float, int, tuple[str, Message]]] = []
         self._seq = itertools.count()
 
-    def inject_faults(self, faults: LinkFaults, me: int) -> None:
+    def inject_faults(self, faults: LinkFaults, me: int, families: tuple[str, ...]) -> None:
         """Put the fault layer between the bus and this process (participant ``me``: a herder id, or
-        :data:`~cic_swarm.core.faults.WORLD`)."""
+        :data:`~cic_swarm.core.faults.WORLD`), for the message ``families`` it receives as a participant (a
+        process that only observes a family — the world counting the pairs — sees it as sent)."""
         self.faults = faults if faults.active else None
         self.me = me
+        self._families = frozenset(families)
 
     # -- declarations -----------------------------------------------------------------------------------
     def subscribe(
@@ -214,7 +217,7 @@ class Endpoint:
     def _through_faults(self, key: str, msg: Message) -> Event | None:
         """The fault layer: the message now, a :class:`Lost` notice, or None (held for its latency)."""
         family = _FAMILY.get(type(msg))
-        if family is None or self.faults is None:
+        if family is None or self.faults is None or family not in self._families:
             return key, msg
         sender = WORLD if family == "meas" else msg.herder  # type: ignore[union-attr]
         if sender == self.me:

@@ -64,6 +64,11 @@ log = logging.getLogger("cic_swarm.world")
 TRUTH_EVERY_S = 0.1
 """How often the world publishes the truth on ``world/truth`` (simulated seconds; 10 Hz, like the rounds)."""
 
+REJOIN_WAIT_S = 30.0
+"""lockstep: how long the world waits, at a scenario's restart (or the end of its freeze), for that herder's
+first command (a new process starts, imports, fetches the scenario; a thawed one catches up): so that the run
+goes on as ``sim`` does, with it back from the same step."""
+
 START_ROSTER_GRACE_S = 5.0
 """After a start, how long the world waits for the liveliness of the herders it names (whoever sent the start
 saw them; this world's session may learn of them a moment later)."""
@@ -128,7 +133,11 @@ class World:
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
         self.link_faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, scenario.dt_s)
-        endpoint.inject_faults(self.link_faults, WORLD)
+        endpoint.inject_faults(self.link_faults, WORLD, ("cmd",))  # it observes the pairs, as sent
+        self._fault_times = sorted(
+            {f.at_s for f in scenario.faults if f.kind != "partition"}
+            | {f.end_s for f in scenario.faults if f.kind == "freeze"}
+        )  # a status goes out at each (whoever does the process faults acts on it at once)
         self.step_hook: Callable[[World], None] | None = None
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
         self.rec = Recorder(scenario)
@@ -136,6 +145,12 @@ class World:
         self.count = Counters()
         self.alive: set[int] = set()
         self.live: set[int] = set()  # herders taking part (started and not lost)
+        self.awaited: set[int] = set()  # herders restarted or thawed by the scenario, awaited back
+        self._comebacks = sorted(
+            [(f.at_s, f.herder) for f in scenario.faults if f.kind == "restart"]
+            + [(f.end_s, f.herder) for f in scenario.faults if f.kind == "freeze"],
+            key=lambda c: c[0],
+        )
         self.last_cmd: dict[int, Array] = {}
         self.plans: dict[int, dict[int, Array | None]] = {}  # herder → step → u̇ (None: lost on the way)
         self.events: list[dict[str, Any]] = []
@@ -149,6 +164,7 @@ class World:
         self.summary: dict[str, Any] | None = None
         self._responded: set[int] = set()  # herders whose command came since the last tick
         self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
+        self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
         self._tick_sent = 0.0
         self._start: Start | None = None
         self._start_deadline = self.clock.now() + config.start_timeout_s
@@ -217,8 +233,11 @@ class World:
             self.alive.add(i)
             if self.policy is not None and self._start is not None and i in self._start.herders:
                 if i not in self.live:  # a restarted herder: the roster without it says it is late, the start
-                    self._publish_roster()  # lets it join; the world takes it back at its first command
-                    self.ep.publish(self.keys.ctl_start, self._start, block=True)
+                    self._publish_roster()  # lets it join, the open step's tick gives it a step to join at;
+                    self.ep.publish(self.keys.ctl_start, self._start, block=True)  # it is taken back at its
+                    if self._tick_now is not None and self._tick_now.k == self.plant.k:  # first command
+                        self.ep.publish(self.keys.world_tick, self._tick_now)
+                        self.count.messages += 1
         else:
             self.alive.discard(i)
             if i in self.live:
@@ -272,6 +291,9 @@ class World:
         last tick to each herder's next command) and lateness. A command that starts before the open step
         arrived late: it is counted, and only its rows from the open step on are kept."""
         k = self.plant.k
+        if self._last_msg.get(c.herder) is c:
+            return  # the same message again: the fault layer's duplicate (not sent twice, not counted)
+        self._last_msg[c.herder] = c
         if c.herder not in self.live and not self._rejoins(c):
             return
         if c.k < k:
@@ -294,11 +316,17 @@ class World:
         so it is taken back (if alive) — its rows for steps already closed are dropped as any late ones, and
         from the next step on the world waits for it again."""
         start = self._start
-        if start is None or c.herder not in start.herders or c.herder not in self.alive:
-            return False
+        if (
+            start is None
+            or self.policy is None
+            or c.herder not in start.herders
+            or c.herder not in self.alive
+        ):
+            return False  # (a command before the run began is not a comeback)
         if self.plant.k >= self.K:
             return False
         self.live.add(c.herder)
+        self.awaited.discard(c.herder)
         self.events.append({"t": float(self.plant.t), "event": "herder_rejoined", "herder": c.herder})
         log.warning("herder %d is back at t = %.2f s; moving its body again", c.herder, self.plant.t)
         self._publish_roster()
@@ -335,8 +363,15 @@ class World:
 
     def lose_silent(self, herders: set[int], why: str) -> None:
         """:meth:`lose` those of ``herders`` that sent nothing at all since the last tick (one that sent its
-        pair is alive, and waiting for a neighbour's)."""
+        pair is alive, and waiting for a neighbour's); stop awaiting a restarted one that did not come."""
+        if given_up := herders & self.awaited:
+            log.warning("herder %s did not rejoin after its restart; going on without it", sorted(given_up))
+            self.awaited -= given_up
         self.lose(herders - self._heard, why)
+
+    def wait_s(self, default: float) -> float:
+        """lockstep: how long to wait for the open step's commands (longer while a restart is awaited)."""
+        return REJOIN_WAIT_S if self.awaited else default
 
     def lose(self, herders: set[int], why: str) -> None:
         """Stop stepping with ``herders`` (their bodies stand still) until a command of theirs comes again."""
@@ -388,8 +423,8 @@ class World:
             self.ep.publish(self._truth_key, self._tick())  # monitoring: not counted in comm.messages
 
     def covered(self, k: int) -> bool:
-        """Whether every live herder's command for step k is in."""
-        return all(k in self.plans.get(i, ()) for i in self.live)
+        """Whether every live (or awaited) herder's command for step k is in."""
+        return all(k in self.plans.get(i, ()) for i in self.live | self.awaited)
 
     def _lacks(self, i: int, k: int, statuses: dict[int, HerderStatus] | None) -> bool:
         """Whether herder i's command for step k (k < K), or its status of round k, is still missing
@@ -402,11 +437,13 @@ class World:
     def waiting_for(self, k: int) -> set[int]:
         """Live herders whose command for k (k < K), or whose status of round k, is still missing."""
         statuses = self._statuses_due(k)
-        return {i for i in self.live if self._lacks(i, k, statuses)}
+        return {i for i in self.live | self.awaited if self._lacks(i, k, statuses)}
 
     def complete(self, k: int) -> bool:
         """Whether :meth:`waiting_for` is empty, without building the set (it runs for every event)."""
         statuses = self._statuses_due(k)
+        if self.awaited:
+            return not any(self._lacks(i, k, statuses) for i in self.live | self.awaited)
         return not any(self._lacks(i, k, statuses) for i in self.live)
 
     def _tick(self) -> Tick:
@@ -470,7 +507,14 @@ class World:
         self.plant.step(udot)  # lost herders (and never-heard ones) stand still
         if self.step_hook is not None:
             self.step_hook(self)
-        self._status("running")
+        while self._comebacks and self.plant.t >= self._comebacks[0][0] - 1e-9:
+            h = self._comebacks.pop(0)[1]
+            if h is not None and h not in self.live and self.mode == "lockstep":
+                self.awaited.add(h)
+        due = bool(self._fault_times) and self.plant.t >= self._fault_times[0] - 1e-9
+        while self._fault_times and self.plant.t >= self._fault_times[0] - 1e-9:
+            self._fault_times.pop(0)
+        self._status("running", force=due)
         if self.progress is not None and k % self._progress_every == 0:
             self.progress(k, self.K)
 
@@ -503,9 +547,9 @@ class World:
         self.summary = summary
 
     # -- reporting --------------------------------------------------------------------------------------
-    def _status(self, state: str, **detail: Any) -> None:
+    def _status(self, state: str, *, force: bool = False, **detail: Any) -> None:
         now = self.clock.now()
-        if state == "running" and now < self._next_status:
+        if state == "running" and now < self._next_status and not force:
             return
         self._next_status = now + self.cfg.status_every_s
         msg = WorldStatus(

@@ -10,16 +10,19 @@ named either by its embedded name or by a path.
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
+import re
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+import tomli_w
 
 from cic_swarm.core.control import ICGains, References
 from cic_swarm.core.faults import FAMILIES, FAULT_KINDS, FaultSpec, NetworkSpec
@@ -34,6 +37,8 @@ FUSION_OBJECTIVES = ("trace_info", "trace_cov", "logdet")
 FUSION_SOLVERS = ("fast", "cvxpy")
 LINEARISATIONS = ("known_input", "full_jacobian")
 HERD_CONTROLS = ("individual", "centroid", "centroid_exact")
+
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -192,24 +197,75 @@ class Scenario:
 # Loading
 
 
-class _Reader:
-    """Reads one TOML table, tracking which keys were used so the rest can be reported as unknown."""
+class _Problems:
+    """Every mistake found in one scenario, in the order found, as (field, message): the loader reads the
+    whole file before it raises, so a user sees every error at once (one line each), not only the first."""
 
-    def __init__(self, data: Mapping[str, Any], where: str, src: str) -> None:
+    def __init__(self, src: str) -> None:
+        self.src = src
+        self.items: list[tuple[str, str]] = []
+
+    def add(self, field: str, msg: str) -> None:
+        if (field, msg) not in self.items:
+            self.items.append((field, msg))
+
+    def add_error(self, e: ConfigError) -> None:
+        """A ConfigError raised while reading (``src: field: message``), filed under its field."""
+        text = str(e).removeprefix(f"{self.src}: ")
+        field, sep, msg = text.partition(": ")
+        self.add(field if sep else "", msg if sep else text)
+
+    def error(self, tag: Callable[[str, str], str] | None = None) -> ConfigError:
+        """One ConfigError holding every problem, one ``src: field: message`` line each (``tag(field, msg)``
+        is appended to a line, e.g. the ``--set`` override that put the value there)."""
+        lines = [
+            (f"{self.src}: {f}: {m}" if f else f"{self.src}: {m}") + (tag(f, m) if tag else "")
+            for f, m in self.items
+        ]
+        head = [] if len(lines) == 1 else [f"{self.src}: {len(lines)} errors"]
+        return ConfigError("\n".join(head + lines), problems=tuple(self.items))
+
+
+class _Reader:
+    """Reads one TOML table, tracking which keys were used so the rest can be reported as unknown.
+
+    A wrong or missing value is filed with the problems of the file (shared by all its readers) and reading
+    goes on with the key's default — or a placeholder when it has none, never used, since a scenario with
+    problems is never built — so that every mistake of a file is reported at once. :meth:`failed` says
+    whether a key had a problem (a check that combines keys skips it then)."""
+
+    def __init__(
+        self, data: Mapping[str, Any], where: str, src: str, problems: _Problems | None = None
+    ) -> None:
         if not isinstance(data, Mapping):
             raise ConfigError(f"{src}: {where or 'top level'}: expected a table, got {type(data).__name__}")
         self.data, self.where, self.src, self.used = data, where, src, set[str]()
+        self.problems = problems if problems is not None else _Problems(src)
+        self.bad: set[str] = set()
 
     def _name(self, key: str) -> str:
         return f"{self.where}.{key}" if self.where else key
 
     def err(self, key: str, msg: str) -> ConfigError:
+        """A ConfigError naming ``key``, to raise where reading cannot go on (the loader files it too)."""
+        self.bad.add(key.split("[", 1)[0])
         return ConfigError(f"{self.src}: {self._name(key)}: {msg}")
+
+    def report(self, key: str, msg: str, fallback: Any = None) -> Any:
+        """File a problem with ``key`` (``key[i]`` for an element) and go on: returns ``fallback``."""
+        self.bad.add(key.split("[", 1)[0])
+        self.problems.add(self._name(key), msg)
+        return fallback
+
+    def failed(self, *keys: str) -> bool:
+        """Whether any of ``keys`` had a problem."""
+        return any(k in self.bad for k in keys)
 
     def has(self, key: str) -> bool:
         return key in self.data
 
     def raw(self, key: str, default: Any = ...) -> Any:
+        """The value of ``key``; ``default`` when absent, or ``...`` (after filing 'missing') if required."""
         self.used.add(key)
         if key not in self.data:
             if default is ...:
@@ -217,64 +273,80 @@ class _Reader:
                     key, [k for k in self.data if k not in self.used], n=1, cutoff=0.8
                 )
                 hint = f"; the table has {typo[0]!r}: a typo?" if typo else ""
-                raise self.err(key, "missing (required)" + hint)
+                return self.report(key, "missing (required)" + hint, ...)
             return default
         return self.data[key]
 
-    def number(self, key: str, default: Any = ..., *, positive: bool = False, nonneg: bool = False) -> float:
+    def number(self, key: str, default: Any = ..., *, positive: bool = False, nonneg: bool = False) -> Any:
+        """A finite float (an int is accepted); ``None`` passes through as an explicit default."""
         v = self.raw(key, default)
-        if v is None:
-            return v  # type: ignore[return-value]  # an explicit None default passes through
+        fb = 1.0 if default is ... or default is None else default
+        if v is None or v is ...:
+            return fb if v is ... else None
         if isinstance(v, bool) or not isinstance(v, int | float):
-            raise self.err(key, f"expected a number, got {type(v).__name__} {v!r}")
+            return self.report(key, f"expected a number, got {type(v).__name__} {v!r}", fb)
         v = float(v)
         if not math.isfinite(v):
-            raise self.err(key, f"must be finite, got {v}")
+            return self.report(key, f"must be finite, got {v}", fb)
         if positive and v <= 0:
-            raise self.err(key, f"must be > 0, got {v}")
+            return self.report(key, f"must be > 0, got {v}", fb)
         if nonneg and v < 0:
-            raise self.err(key, f"must be ≥ 0, got {v}")
+            return self.report(key, f"must be ≥ 0, got {v}", fb)
         return v
 
     def integer(self, key: str, default: Any = ..., *, nonneg: bool = False) -> int:
         v = self.raw(key, default)
+        fb = 1 if default is ... else default
+        if v is ...:
+            return fb
         if isinstance(v, bool) or not isinstance(v, int):
-            raise self.err(key, f"expected an integer, got {type(v).__name__} {v!r}")
+            return self.report(key, f"expected an integer, got {type(v).__name__} {v!r}", fb)  # type: ignore[no-any-return]
         if nonneg and v < 0:
-            raise self.err(key, f"must be ≥ 0, got {v}")
+            return self.report(key, f"must be ≥ 0, got {v}", fb)  # type: ignore[no-any-return]
         return v
 
     def boolean(self, key: str, default: Any = ...) -> bool:
         v = self.raw(key, default)
+        fb = False if default is ... else default
+        if v is ...:
+            return fb
         if not isinstance(v, bool):
-            raise self.err(key, f"expected true or false, got {type(v).__name__} {v!r}")
+            return self.report(key, f"expected true or false, got {type(v).__name__} {v!r}", fb)  # type: ignore[no-any-return]
         return v
 
     def string(self, key: str, default: Any = ..., *, choices: tuple[str, ...] | None = None) -> str:
         v = self.raw(key, default)
+        fb = (choices[0] if choices else "") if default is ... else default
+        if v is ...:
+            return fb
         if not isinstance(v, str):
-            raise self.err(key, f"expected a string, got {type(v).__name__} {v!r}")
+            return self.report(key, f"expected a string, got {type(v).__name__} {v!r}", fb)  # type: ignore[no-any-return]
         if choices is not None and v not in choices:
-            raise self.err(key, f"must be one of {', '.join(choices)}; got {v!r}")
+            near = difflib.get_close_matches(v, choices, n=1, cutoff=0.6)
+            mean = f"; did you mean {near[0]!r}?" if near else ""
+            return self.report(key, f"must be one of {', '.join(choices)}; got {v!r}{mean}", fb)  # type: ignore[no-any-return]
         return v
 
-    def point(self, key: str, default: Any = ...) -> tuple[float, float]:
-        if key not in self.data:
-            self.used.add(key)
-            if default is ...:
-                raise self.err(key, "missing (required)")
-            return default  # type: ignore[no-any-return]
-        return _point(self.raw(key), lambda m: self.err(key, m))
+    def point(self, key: str, default: Any = ...) -> Any:
+        """An ``[x, y]`` pair of finite numbers (``(0, 0)`` after a problem)."""
+        v = self.raw(key, default)
+        if v is ... or v is default:
+            return (0.0, 0.0) if v is ... else v
+        problem = _point_problem(v)
+        return (float(v[0]), float(v[1])) if problem is None else self.report(key, problem, (0.0, 0.0))
 
     def numbers(self, key: str, default: Any = ...) -> tuple[float, ...]:
         v = self.raw(key, default)
+        if v is ...:
+            return ()
         if not isinstance(v, list):
-            raise self.err(key, f"expected a list of numbers, got {type(v).__name__}")
+            return self.report(key, f"expected a list of numbers, got {type(v).__name__}", ())  # type: ignore[no-any-return]
         out = []
         for i, a in enumerate(v):
             if isinstance(a, bool) or not isinstance(a, int | float) or not math.isfinite(float(a)):
-                raise self.err(f"{key}[{i}]", f"expected a finite number, got {a!r}")
-            out.append(float(a))
+                self.report(f"{key}[{i}]", f"expected a finite number, got {a!r}")
+            else:
+                out.append(float(a))
         return tuple(out)
 
     def table(self, key: str) -> _Reader | None:
@@ -282,35 +354,34 @@ class _Reader:
         if v is None:
             return None
         if not isinstance(v, Mapping):
-            raise self.err(key, f"expected a table, got {type(v).__name__}")
-        return _Reader(v, self._name(key), self.src)
+            return self.report(key, f"expected a table, got {type(v).__name__}")  # type: ignore[no-any-return]
+        return _Reader(v, self._name(key), self.src, self.problems)
 
     def tables(self, key: str) -> list[_Reader]:
         v = self.raw(key, [])
         if not isinstance(v, list) or not all(isinstance(t, Mapping) for t in v):
-            raise self.err(key, "expected an array of tables ([[...]])")
-        return [_Reader(t, f"{self._name(key)}[{i}]", self.src) for i, t in enumerate(v)]
+            return self.report(key, "expected an array of tables ([[...]])", [])  # type: ignore[no-any-return]
+        return [_Reader(t, f"{self._name(key)}[{i}]", self.src, self.problems) for i, t in enumerate(v)]
 
     def done(self, hint: str = "") -> None:
-        """Raise for the first key that was never read (``hint`` is appended to the message)."""
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            also = "" if len(extra) == 1 else f" (also: {', '.join(extra[1:])})"
-            near = difflib.get_close_matches(extra[0], sorted(self.used), n=1, cutoff=0.8)
+        """File every key that was never read as unknown, each with a did-you-mean (``hint`` appended)."""
+        for key in sorted(set(self.data) - self.used):
+            near = difflib.get_close_matches(key, sorted(self.used), n=1, cutoff=0.8)
             mean = f"; did you mean {near[0]!r}?" if near else ""
-            raise self.err(extra[0], "unknown key" + mean + also + (f"; {hint}" if hint else ""))
+            self.report(key, "unknown key" + mean + (f"; {hint}" if hint else ""))
 
 
-def _point(v: Any, err: Any) -> tuple[float, float]:
+def _point_problem(v: Any) -> str | None:
+    """What is wrong with ``v`` as a point ``[x, y]``, or None."""
     if not isinstance(v, list):
-        raise err(f"expected 2 numbers [x, y], got {type(v).__name__} {v!r}")
+        return f"expected 2 numbers [x, y], got {type(v).__name__} {v!r}"
     if len(v) != 2:
-        raise err(f"expected 2 numbers [x, y], got {len(v)}")
+        return f"expected 2 numbers [x, y], got {len(v)}"
     if any(isinstance(a, bool) or not isinstance(a, int | float) for a in v):
-        raise err(f"expected 2 numbers [x, y], got {v!r}")
+        return f"expected 2 numbers [x, y], got {v!r}"
     if not all(math.isfinite(float(a)) for a in v):
-        raise err(f"must be finite, got {v!r}")
-    return (float(v[0]), float(v[1]))
+        return f"must be finite, got {v!r}"
+    return None
 
 
 def _model_hint(model: str) -> str:
@@ -344,9 +415,28 @@ def _evader(r: _Reader, default_model: str = "inverse") -> EvaderSpec:
     return EvaderSpec(model, params, position, target, ref)
 
 
-def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
-    """Build a validated :class:`Scenario` from parsed TOML data; ``source`` names the file in errors."""
+def _collecting(problems: _Problems, read: Callable[[], _T], fallback: _T) -> _T:
+    """``read()``; a ConfigError it raises (a table that cannot be read further) is filed, ``fallback`` returned."""
+    try:
+        return read()
+    except ConfigError as e:
+        problems.add_error(e)
+        return fallback
+
+
+def parse_scenario(
+    data: Mapping[str, Any], source: str = "<memory>", *, overrides: Sequence[str] = ()
+) -> Scenario:
+    """Build a validated :class:`Scenario` from parsed TOML data; ``source`` names the file in errors.
+
+    Every problem of the file is reported at once: one :class:`ConfigError` whose message has one
+    ``source: field: message`` line per problem (its ``problems`` attribute holds the (field, message) pairs).
+    ``overrides`` (``KEY=VALUE`` strings, see :func:`apply_overrides`) are applied to ``data`` first; a problem
+    in a field they set says so.
+    """
+    data = apply_overrides(data, overrides, source) if overrides else data
     top = _Reader(data, "", source)
+    p = top.problems
     name = top.string("name")
     seed = top.integer("seed", 0, nonneg=True)
     duration = top.number("duration_s", positive=True)
@@ -355,19 +445,29 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
     tol = top.number("tolerance_m", 0.05, positive=True)
     checkpoints = top.numbers("checkpoints_s", [])
     for i, c in enumerate(checkpoints):
-        if not 0 <= c <= duration:
-            raise top.err(f"checkpoints_s[{i}]", f"must lie in [0, duration_s={duration}], got {c}")
+        if not top.failed("duration_s") and not 0 <= c <= duration:
+            top.report(f"checkpoints_s[{i}]", f"must lie in [0, duration_s={duration}], got {c}")
     rng = np.random.default_rng(seed)
-    control = _control(top)
-    est = _estimation(top, dt)
-    herd, evaders = _herd(top, [_evader(r) for r in top.tables("evaders")], rng)
-    if not evaders:
-        raise top.err("evaders", "at least one evader is required ([[evaders]] or [herd.cloud])")
-    herders = _herders(top, evaders)
-    cohesion = _cohesion(top)
-    network = _network(top)
-    faults = _faults(top, len(herders), duration)
+    control = _collecting(p, lambda: _control(top), ControlSpec())
+    est = _collecting(p, lambda: _estimation(top, dt), None)
+    evaders: list[EvaderSpec] = []
+    for r in top.tables("evaders"):
+        e = _collecting(p, lambda r=r: _evader(r), None)  # type: ignore[misc]  # (r bound per table)
+        if e is not None:
+            evaders.append(e)
+    no_herd: tuple[HerdSpec, list[EvaderSpec]] = (HerdSpec(), [])
+    herd, evs = _collecting(p, lambda: _herd(top, evaders, rng), no_herd)
+    if not evs and not top.failed("evaders", "herd"):
+        top.report("evaders", "at least one evader is required ([[evaders]] or [herd.cloud])")
+    no_herders: list[tuple[float, float]] = []
+    herders = _collecting(p, lambda: _herders(top, evs), no_herders)
+    cohesion = _collecting(p, lambda: _cohesion(top), None)
+    network = _collecting(p, lambda: _network(top), None)
+    no_faults: tuple[FaultSpec, ...] = ()
+    faults = _collecting(p, lambda: _faults(top, len(herders), duration), no_faults)
     top.done()
+    if p.items:
+        raise p.error(_override_tag(overrides))
     s = Scenario(
         name=name,
         seed=seed,
@@ -376,7 +476,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<memory>") -> Scenari
         v_max=v_max,
         tolerance_m=tol,
         control=control,
-        evaders=tuple(evaders),
+        evaders=tuple(evs),
         herders=tuple(herders),
         estimation=est,
         herd=herd,
@@ -424,8 +524,10 @@ def _estimation(top: _Reader, dt: float) -> EstimationSpec | None:
     )
     et.done()
     ratio = est.comm_period_s / dt
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise et.err("comm_period_s", f"must be a whole multiple of dt_s={dt}, got {est.comm_period_s}")
+    if not (et.failed("comm_period_s") or top.failed("dt_s")) and (
+        abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1
+    ):
+        et.report("comm_period_s", f"must be a whole multiple of dt_s={dt}, got {est.comm_period_s}")
     return est
 
 
@@ -443,20 +545,22 @@ def _herd(
     subgoals = None
     if sub is not None:
         if not isinstance(sub, list) or len(sub) != 2:
-            raise ht.err("subgoals", "expected two points [[x, y], [x, y]]")
-        subgoals = (
-            _point(sub[0], lambda m: ht.err("subgoals[0]", m)),
-            _point(sub[1], lambda m: ht.err("subgoals[1]", m)),
-        )
-    if control_kind != "individual" and goal is None:
-        raise ht.err("goal", f"required when control = {control_kind!r}")
-    if (split is None) != (subgoals is None):
-        raise ht.err("split_at_s" if split is None else "subgoals", "split_at_s and subgoals go together")
+            ht.report("subgoals", "expected two points [[x, y], [x, y]]")
+        else:
+            for i, pt in enumerate(sub):
+                if (m := _point_problem(pt)) is not None:
+                    ht.report(f"subgoals[{i}]", m)
+        if not ht.failed("subgoals"):
+            subgoals = ((float(sub[0][0]), float(sub[0][1])), (float(sub[1][0]), float(sub[1][1])))
+    if control_kind != "individual" and goal is None and not ht.failed("goal", "control"):
+        ht.report("goal", f"required when control = {control_kind!r}")
+    if (split is None) != (sub is None) and not ht.failed("split_at_s"):
+        ht.report("split_at_s" if split is None else "subgoals", "split_at_s and subgoals go together")
     herd = HerdSpec(control_kind, ht.number("theta", 1.2, positive=True), goal, split, subgoals)
     cloud = ht.table("cloud")
     if cloud is not None:
         if evaders:
-            raise cloud.err("count", "give either [[evaders]] or [herd.cloud], not both")
+            cloud.report("count", "give either [[evaders]] or [herd.cloud], not both")
         evaders = _cloud(cloud, rng)
     ht.done()
     return herd, evaders
@@ -466,7 +570,7 @@ def _cloud(cloud: _Reader, rng: np.random.Generator) -> list[EvaderSpec]:
     """``[herd.cloud]``: ``count`` evaders ~ N(mean, std² I) of one model (its keys as an evader's)."""
     count = cloud.integer("count")
     if count < 1:
-        raise cloud.err("count", f"must be ≥ 1, got {count}")
+        count = cloud.report("count", f"must be ≥ 1, got {count}", 1)
     mean = np.array(cloud.point("mean"))
     std = cloud.number("std_m", 1.0, positive=True)
     cloud_model = cloud.string("model", "inverse", choices=tuple(MODELS))
@@ -474,8 +578,10 @@ def _cloud(cloud: _Reader, rng: np.random.Generator) -> list[EvaderSpec]:
     proto = {k: cloud.data[k] for k in keys if k in cloud.data}
     cloud.used.update(proto)
     pts = rng.normal(mean, std, size=(count, 2))
+    # the evaders' problems are the cloud's: filed once (the problems drop repeats)
     evaders = [
-        _evader(_Reader({**proto, "position": [float(a), float(b)]}, "herd.cloud", cloud.src)) for a, b in pts
+        _evader(_Reader({**proto, "position": [float(a), float(b)]}, "herd.cloud", cloud.src, cloud.problems))
+        for a, b in pts
     ]
     cloud.done(_model_hint(cloud_model))
     return evaders
@@ -490,13 +596,15 @@ def _herders(top: _Reader, evaders: list[EvaderSpec]) -> list[tuple[float, float
     ring = top.table("herder_ring")
     if ring is not None:
         if herders:
-            raise ring.err("radius_m", "give either [[herders]] or [herder_ring], not both")
+            ring.report("radius_m", "give either [[herders]] or [herder_ring], not both")
         radius = ring.number("radius_m", positive=True)
         angles = ring.numbers("angles_deg")
         centre = ring.point("center", None)
         ring.done()
         centre_xy = (
-            np.array([e.position for e in evaders]).mean(axis=0) if centre is None else np.array(centre)
+            np.array([e.position for e in evaders]).mean(axis=0)
+            if centre is None and evaders
+            else np.array(centre or (0.0, 0.0))
         )
         herders = [
             (
@@ -505,8 +613,8 @@ def _herders(top: _Reader, evaders: list[EvaderSpec]) -> list[tuple[float, float
             )
             for a in angles
         ]
-    if not herders:
-        raise top.err("herders", "at least one herder is required ([[herders]] or [herder_ring])")
+    if not herders and not top.failed("herders", "herder_ring"):
+        top.report("herders", "at least one herder is required ([[herders]] or [herder_ring])")
     return herders
 
 
@@ -533,17 +641,19 @@ def _network(top: _Reader) -> NetworkSpec | None:
     for key in probability:
         probability[key] = nt.number(key, 0.0, nonneg=True)
         if probability[key] >= 1:
-            raise nt.err(key, f"must be a probability below 1, got {probability[key]}")
+            probability[key] = nt.report(key, f"must be a probability below 1, got {probability[key]}", 0.0)
     latency = nt.number("latency_ms", 0.0, nonneg=True)
     jitter = nt.number("jitter_ms", 0.0, nonneg=True)
     apply_to = nt.raw("apply_to", ["info"])
     if not isinstance(apply_to, list) or not apply_to or not all(isinstance(a, str) for a in apply_to):
-        raise nt.err("apply_to", f"expected a non-empty list of {', '.join(FAMILIES)}, got {apply_to!r}")
+        apply_to = nt.report(
+            "apply_to", f"expected a non-empty list of {', '.join(FAMILIES)}, got {apply_to!r}", ["info"]
+        )
     for i, family in enumerate(apply_to):
         if family not in FAMILIES:
-            raise nt.err(f"apply_to[{i}]", f"must be one of {', '.join(FAMILIES)}; got {family!r}")
+            nt.report(f"apply_to[{i}]", f"must be one of {', '.join(FAMILIES)}; got {family!r}")
     if len(set(apply_to)) != len(apply_to):
-        raise nt.err("apply_to", f"lists a family twice: {apply_to}")
+        nt.report("apply_to", f"lists a family twice: {apply_to}")
     nt.done()
     return NetworkSpec(
         drop=probability["drop"],
@@ -561,19 +671,19 @@ def _faults(top: _Reader, n_herders: int, duration: float) -> tuple[FaultSpec, .
     for ft in top.tables("faults"):
         kind = ft.string("kind", choices=FAULT_KINDS)
         at = ft.number("at_s", nonneg=True)
-        if at >= duration:
-            raise ft.err("at_s", f"must be before duration_s={duration}, got {at}")
+        if at >= duration and not (ft.failed("at_s") or top.failed("duration_s")):
+            ft.report("at_s", f"must be before duration_s={duration}, got {at}")
         timed = kind in ("partition", "freeze")
         span = ft.number("duration_s", positive=True) if timed else 0.0
         herder = None if kind == "partition" else ft.integer("herder", nonneg=True)
-        if herder is not None and herder >= n_herders:
-            raise ft.err("herder", f"must be a herder id below {n_herders}, got {herder}")
+        if herder is not None and herder >= n_herders and not ft.failed("herder"):
+            ft.report("herder", f"must be a herder id below {n_herders}, got {herder}")
         groups = _groups(ft, n_herders) if kind == "partition" else ()
         ft.done(f"a {kind} takes {_FAULT_KEYS[kind]}")
         if kind == "restart" and not any(
             f.kind == "kill" and f.herder == herder and f.at_s < at for f in out
         ):
-            raise ft.err(
+            ft.report(
                 "herder", f"a restart of herder {herder} needs an earlier kill of it ([[faults]] above)"
             )
         out.append(FaultSpec(kind=kind, at_s=at, duration_s=span, herder=herder, groups=groups))
@@ -590,79 +700,198 @@ _FAULT_KEYS = {
 
 def _groups(ft: _Reader, n_herders: int) -> tuple[tuple[int, ...], ...]:
     raw = ft.raw("groups")
+    if raw is ...:
+        return ()  # (missing: filed by raw)
     if not isinstance(raw, list) or len(raw) < 2 or not all(isinstance(g, list) and g for g in raw):
-        raise ft.err("groups", f"expected at least two non-empty lists of herder ids, got {raw!r}")
+        return ft.report("groups", f"expected at least two non-empty lists of herder ids, got {raw!r}", ())  # type: ignore[no-any-return]
     seen: list[int] = []
     for gi, group in enumerate(raw):
         for hi, h in enumerate(group):
             if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h < n_herders:
-                raise ft.err(f"groups[{gi}][{hi}]", f"expected a herder id below {n_herders}, got {h!r}")
-            seen.append(h)
-    if sorted(seen) != list(range(n_herders)):
-        raise ft.err("groups", f"must list every herder 0 … {n_herders - 1} exactly once, got {raw}")
+                ft.report(f"groups[{gi}][{hi}]", f"expected a herder id below {n_herders}, got {h!r}")
+            else:
+                seen.append(h)
+    if sorted(seen) != list(range(n_herders)) and not ft.failed("groups"):
+        ft.report("groups", f"must list every herder 0 … {n_herders - 1} exactly once, got {raw}")
     return tuple(tuple(g) for g in raw)
 
 
 def _validate_scenario(s: Scenario) -> None:
-    src = s.source
+    """Checks of the built scenario as a whole (every problem of it at once)."""
+    problems = _Problems(s.source)
     if s.steps < 1:
-        raise ConfigError(f"{src}: duration_s: shorter than one control step dt_s={s.dt_s}")
+        problems.add("duration_s", f"shorter than one control step dt_s={s.dt_s}")
     if s.herd.control != "individual" and s.herd.split_at_s is not None and s.herd.split_at_s >= s.duration_s:
-        raise ConfigError(
-            f"{src}: herd.split_at_s: {s.herd.split_at_s} is not before duration_s={s.duration_s}"
-        )
+        problems.add("herd.split_at_s", f"{s.herd.split_at_s} is not before duration_s={s.duration_s}")
     if s.herd.control != "individual" and s.estimation is not None:
-        raise ConfigError(f"{src}: estimation: not supported with herd.control = {s.herd.control!r} (yet)")
+        problems.add("estimation", f"not supported with herd.control = {s.herd.control!r} (yet)")
     x0, u0 = s.x0(), s.u0()
     dmin = np.min(np.linalg.norm(x0[:, None, :] - u0[None, :, :], axis=2))
     if dmin < 1e-6:
-        raise ConfigError(f"{src}: herders: a herder starts on an evader (distance {dmin:.2e} m)")
+        problems.add("herders", f"a herder starts on an evader (distance {dmin:.2e} m)")
+    if problems.items:
+        raise problems.error()
 
 
-def load_scenario(name_or_path: str | Path, *, seed: int | None = None) -> Scenario:
-    """Load an embedded scenario by name (see :func:`embedded_scenarios`) or a TOML file by path.
+# ----------------------------------------------------------------------------------------------------------
+# Overrides (``--set KEY=VALUE``)
 
-    ``seed`` replaces the file's seed before anything random (evader clouds, noise) is drawn.
-    """
+_SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)((?:\[\d+\])*)$")
+_BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
+
+
+def parse_override(text: str) -> tuple[tuple[str | int, ...], Any]:
+    """``KEY=VALUE`` → (path, value): KEY a dotted path whose parts may index arrays of tables
+    (``estimation.R``, ``evaders[2].theta``), VALUE a TOML value (``0.05``, ``true``, ``[1.0, 2.0]``,
+    ``"text"``, ``{ kind = "sinusoid" }``); a bare word (``logdet``) is taken as a string."""
+    key, sep, value = text.partition("=")
+    key, value = key.strip(), value.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. estimation.R=0.05")
+    path: list[str | int] = []
+    for part in key.split("."):
+        m = _SEGMENT.match(part.strip())
+        if m is None:
+            raise ConfigError(
+                f"--set {text}: {key!r} is not a dotted key path (e.g. estimation.R, evaders[2].theta)"
+            )
+        path.append(m.group(1))
+        path.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
+    try:
+        parsed = tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not _BARE_WORD.match(value):
+            raise ConfigError(
+                f'--set {text}: {value!r} is not a TOML value (a number, true/false, a "string", [a, list])'
+            ) from None
+        parsed = value
+    return tuple(path), parsed
+
+
+def _dotted(path: Sequence[str | int]) -> str:
+    out = ""
+    for p in path:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else p)
+    return out
+
+
+def apply_overrides(
+    data: Mapping[str, Any], overrides: Sequence[str], source: str = "<scenario>"
+) -> dict[str, Any]:
+    """A copy of the raw TOML ``data`` with every ``KEY=VALUE`` of ``overrides`` set, in order (later ones
+    win). Missing tables on the way are created (``estimation.R`` on a scenario without ``[estimation]``
+    adds the table); the result is validated as a file is, by :func:`parse_scenario`, so an unknown key or a
+    wrong value is reported by its field. A path through a value that is not a table, or an index past the
+    end of an array of tables, is a ConfigError naming the override."""
+    out: dict[str, Any] = copy.deepcopy(dict(data))
+    for text in overrides:
+        path, value = parse_override(text)
+        node: Any = out
+        for i, part in enumerate(path[:-1]):
+            where = _dotted(path[: i + 1])
+            nxt = path[i + 1]
+            if isinstance(part, int):
+                if part >= len(node):
+                    raise ConfigError(f"--set {text}: {where}: {source} has {len(node)} of them (0-based)")
+                node = node[part]
+            else:
+                if part not in node:
+                    node[part] = [] if isinstance(nxt, int) else {}
+                node = node[part]
+            want = list if isinstance(nxt, int) else Mapping
+            if not isinstance(node, want):
+                kind = "an array of tables" if want is list else "a table"
+                raise ConfigError(f"--set {text}: {where} is not {kind} in {source}")
+        last = path[-1]
+        if isinstance(last, int):
+            if last >= len(node):
+                raise ConfigError(
+                    f"--set {text}: {_dotted(path)}: {source} has {len(node)} of them (0-based)"
+                )
+        node[last] = value
+    return out
+
+
+def _override_tag(overrides: Sequence[str]) -> Callable[[str, str], str] | None:
+    """For problem lines: ``(--set KEY=VALUE)`` after a field an override set (or a field inside it), or
+    whose message names one (``checkpoints_s[2]: must lie in [0, duration_s=10.0]``)."""
+    if not overrides:
+        return None
+    paths = [(_dotted(parse_override(o)[0]), o.strip()) for o in overrides]
+
+    def tag(field: str, msg: str) -> str:
+        hits = [
+            o
+            for p, o in paths
+            if field == p or field.startswith((p + ".", p + "[")) or re.search(rf"\b{re.escape(p)}=", msg)
+        ]
+        return f" (--set {hits[-1]})" if hits else ""
+
+    return tag
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Files and names
+
+
+def _read_source(name_or_path: str | Path) -> tuple[str, str]:
+    """(TOML text, source name) of an embedded scenario name or a file path; a ConfigError says what is wrong."""
     p = Path(name_or_path)
-    text: str
     if p.suffix == ".toml" or p.exists():
         if p.is_dir():
             raise ConfigError(f"{p}: is a directory, not a scenario file (a .toml file or an embedded name)")
         if not p.is_file():
             raise ConfigError(f"{p}: no such scenario file")
         try:
-            text, source = p.read_text(encoding="utf-8"), p.name
+            return p.read_text(encoding="utf-8"), p.name
         except UnicodeDecodeError as e:
             raise ConfigError(
                 f"{p}: not a text (UTF-8) TOML file: byte {e.start} is 0x{e.object[e.start]:02x}"
             ) from None
         except OSError as e:
             raise ConfigError(f"{p}: cannot be read: {e.strerror or e}") from None
-    else:
-        names = embedded_scenarios()
-        if str(name_or_path) not in names:
-            raise ConfigError(
-                f"unknown scenario {str(name_or_path)!r}: not a file, and not one of {', '.join(names)}"
-            )
-        text = resources.files("cic_swarm.scenarios").joinpath(f"{name_or_path}.toml").read_text("utf-8")
-        source = f"{name_or_path}.toml"
-    return loads_scenario(text, source, seed=seed)
+    names = embedded_scenarios()
+    if str(name_or_path) not in names:
+        near = difflib.get_close_matches(str(name_or_path), names, n=1, cutoff=0.6)
+        mean = f"; did you mean {near[0]!r}?" if near else ""
+        raise ConfigError(
+            f"unknown scenario {str(name_or_path)!r}{mean} (not a file, and not one of {', '.join(names)})"
+        )
+    text = resources.files("cic_swarm.scenarios").joinpath(f"{name_or_path}.toml").read_text("utf-8")
+    return text, f"{name_or_path}.toml"
 
 
-def loads_scenario(text: str, source: str = "<string>", *, seed: int | None = None) -> Scenario:
-    """Parse scenario TOML text; syntax errors become ConfigError naming the source."""
+def load_scenario(
+    name_or_path: str | Path, *, seed: int | None = None, overrides: Sequence[str] = ()
+) -> Scenario:
+    """Load an embedded scenario by name (see :func:`embedded_scenarios`) or a TOML file by path.
+
+    ``seed`` replaces the file's seed before anything random (evader clouds, noise) is drawn; ``overrides``
+    (``KEY=VALUE``, as ``--set``) replace any field first (:func:`apply_overrides`).
+    """
+    text, source = _read_source(name_or_path)
+    return loads_scenario(text, source, seed=seed, overrides=overrides)
+
+
+def _toml_data(text: str, source: str) -> dict[str, Any]:
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source}: not valid TOML: {e}") from None
+
+
+def loads_scenario(
+    text: str, source: str = "<string>", *, seed: int | None = None, overrides: Sequence[str] = ()
+) -> Scenario:
+    """Parse scenario TOML text; syntax errors become ConfigError naming the source."""
+    data = _toml_data(text, source)
     if seed is not None:
         if seed < 0:
             raise ConfigError(
                 f"the seed override must be ≥ 0, got {seed} (the scenario {source} is not at fault)"
             )
         data["seed"] = seed
-    return parse_scenario(data, source)
+    return parse_scenario(data, source, overrides=overrides)
 
 
 def embedded_scenarios() -> list[str]:
@@ -671,9 +900,10 @@ def embedded_scenarios() -> list[str]:
     return sorted(f.name[: -len(".toml")] for f in files if f.name.endswith(".toml"))
 
 
-def scenario_text(name_or_path: str | Path) -> str:
-    """The TOML text of a scenario (embedded name or path) — what the world serves to agents."""
-    p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        return p.read_text(encoding="utf-8")
-    return resources.files("cic_swarm.scenarios").joinpath(f"{name_or_path}.toml").read_text("utf-8")
+def scenario_text(name_or_path: str | Path, overrides: Sequence[str] = ()) -> str:
+    """The TOML text of a scenario (embedded name or path) — what the world serves to agents. With
+    ``overrides``, the text of the overridden scenario (written anew: the file's comments are not kept)."""
+    text, source = _read_source(name_or_path)
+    if not overrides:
+        return text
+    return tomli_w.dumps(apply_overrides(_toml_data(text, source), overrides, source))

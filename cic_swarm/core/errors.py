@@ -13,7 +13,18 @@ class CicError(Exception):
 
 
 class ConfigError(CicError, ValueError):
-    """A scenario or configuration value is wrong. The message names the field (and the file)."""
+    """A scenario or configuration value is wrong. The message names the field (and the file).
+
+    A scenario loader that found several problems raises one ConfigError with one line per problem;
+    ``problems`` holds them as (field, message) pairs (empty when the error was not built from a list).
+    """
+
+    def __init__(self, message: str, problems: tuple[tuple[str, str], ...] = ()) -> None:
+        super().__init__(message)
+        self.problems = problems
+
+    def __reduce__(self) -> tuple[type[ConfigError], tuple[str, tuple[tuple[str, str], ...]]]:
+        return type(self), (str(self), self.problems)
 
 
 RejectReason = Literal["payload", "version", "type", "run", "field", "limits", "identity"]

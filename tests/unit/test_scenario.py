@@ -188,3 +188,113 @@ def test_a_typo_in_a_key_is_named_with_a_did_you_mean() -> None:
     text = scenario_text("paper-5x5-inverse").replace("tolerance_m", "tolerance_m = 0.1\ntolerence_m")
     with pytest.raises(ConfigError, match=r"tolerence_m: unknown key; did you mean 'tolerance_m'\?"):
         loads_scenario(text, "t.toml")
+
+
+def test_every_error_of_a_file_is_reported_at_once_each_naming_its_field() -> None:
+    text = (
+        scenario_text("paper-cic-5x5-inverse")
+        .replace("duration_s", "durration_s")
+        .replace('fusion = "trace_cov"', 'fusion = "trace-cov"')
+        .replace("R = 0.07", "R = -1.0")
+        .replace("position = [2.1, 0.7]", "position = [2.1]")
+        .replace("F1 = 0.25", "F3 = 0.25")
+    )
+    with pytest.raises(ConfigError) as ei:
+        loads_scenario(text, "t.toml")
+    e = ei.value
+    assert [f for f, _ in e.problems] == [
+        "duration_s",
+        "control.F3",
+        "estimation.R",
+        "estimation.fusion",
+        "evaders[0].position",
+        "durration_s",
+    ]
+    lines = str(e).splitlines()
+    assert lines[0] == f"t.toml: {len(e.problems)} errors"
+    assert all(line.startswith("t.toml: ") for line in lines)
+    assert "t.toml: durration_s: unknown key; did you mean 'duration_s'?" in lines
+    assert any("estimation.fusion: must be one of" in x and "did you mean 'trace_cov'?" in x for x in lines)
+    assert "t.toml: estimation.R: must be > 0, got -1.0" in lines
+
+
+def test_several_unknown_keys_each_get_their_own_line() -> None:
+    with pytest.raises(ConfigError) as ei:
+        loads_scenario("colour = 1\ntolerence_m = 0.1\n" + GOOD, "t.toml")
+    assert ei.value.problems == (
+        ("colour", "unknown key"),
+        ("tolerence_m", "unknown key; did you mean 'tolerance_m'?"),
+    )
+
+
+def test_one_error_stays_one_line() -> None:
+    with pytest.raises(ConfigError) as ei:
+        loads_scenario(GOOD.replace("duration_s = 1.0", "duration_s = -1.0"), "t.toml")
+    assert str(ei.value) == "t.toml: duration_s: must be > 0, got -1.0"
+
+
+def test_overrides_set_any_field_by_its_dotted_path_as_toml_values() -> None:
+    base = load_scenario("paper-cic-5x5-inverse")
+    s = load_scenario(
+        "paper-cic-5x5-inverse",
+        overrides=[
+            "estimation.R=0.05",
+            "duration_s=10",
+            "checkpoints_s=[1.0, 10]",
+            "estimation.fusion=logdet",  # a bare word is a string
+            'estimation.solver="fast"',
+            "control.saturation=false",
+            "evaders[2].position=[0.5, -0.5]",
+            "evaders[2].reference = { start_s = 5.0, w = 0.1 }",
+        ],
+    )
+    assert s.estimation is not None and base.estimation is not None
+    assert s.estimation.R == 0.05 and s.duration_s == 10.0 and s.checkpoints_s == (1.0, 10.0)
+    assert s.estimation.fusion == "logdet" and s.control.saturation is False
+    assert s.evaders[2].position == (0.5, -0.5) and s.evaders[1] == base.evaders[1]
+    assert s.evaders[2].reference is not None and s.evaders[2].reference.start_s == 5.0
+    assert s.estimation.Q == base.estimation.Q  # the rest untouched
+    # a table that was not there is created (perfect information → estimating)
+    e = load_scenario("paper-5x5-inverse", overrides=["estimation.R=0.05"])
+    assert load_scenario("paper-5x5-inverse").estimation is None
+    assert e.estimation is not None and e.estimation.R == 0.05
+    # later ones win; the seed override comes before them
+    assert load_scenario("paper-5x5-inverse", overrides=["seed=3", "seed=4"]).seed == 4
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        (
+            ["estimation.RR=0.05"],
+            r"^paper-cic-5x5-inverse\.toml: estimation\.RR: unknown key.* \(--set estimation\.RR=0\.05\)$",
+        ),
+        (["estimation.R=-1"], r"estimation\.R: must be > 0, got -1\.0 \(--set estimation\.R=-1\)$"),
+        (["duration_s=oops"], r"duration_s: expected a number, got str 'oops' \(--set duration_s=oops\)$"),
+        (
+            ["duration_s=10"],
+            r"checkpoints_s\[2\]: must lie in \[0, duration_s=10\.0\], got 20\.0 \(--set duration_s=10\)",
+        ),
+        (
+            ["evaders[9].theta=1"],
+            r"^--set evaders\[9\]\.theta=1: evaders\[9\]: paper-cic-5x5-inverse\.toml has 5",
+        ),
+        (["seed.x=1"], r"^--set seed\.x=1: seed is not a table"),
+        (["duration_s"], r"^--set 'duration_s': expected KEY=VALUE"),
+        (["estimation.R=0.0.5"], r"^--set estimation\.R=0\.0\.5: '0\.0\.5' is not a TOML value"),
+        (["a..b=1"], r"is not a dotted key path"),
+    ],
+)
+def test_a_bad_override_is_named_like_a_bad_file(overrides: list[str], match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        load_scenario("paper-cic-5x5-inverse", overrides=overrides)
+
+
+def test_scenario_text_with_overrides_is_the_overridden_scenario() -> None:
+    """What the world serves to the agents (up): loading it gives the overridden scenario."""
+    o = ["estimation.R=0.05", "duration_s=12", "checkpoints_s=[1.0]"]
+    text = scenario_text("paper-cic-5x5-inverse", o)
+    assert loads_scenario(text, "paper-cic-5x5-inverse.toml") == load_scenario(
+        "paper-cic-5x5-inverse", overrides=o
+    )
+    assert scenario_text("paper-cic-5x5-inverse") == scenario_text("paper-cic-5x5-inverse", ())

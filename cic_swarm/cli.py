@@ -1,30 +1,54 @@
 """The ``cic-swarm`` command line (Typer): parse → config → call a main. No logic lives here.
 
-Exit codes: 0 the herding succeeded, 1 it failed its tolerance, 2 bad input (the error is printed on one
-line, no traceback).
+Exit codes (:data:`EXIT_CODES`): 0 the run met its scenario, 1 it did not (the herding tolerance or another
+bar), 2 bad input or a run that cannot complete (the error on one line per problem, no traceback), 3 an
+internal error (a bug: one line naming the log file that holds the traceback), 130 interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
 
+import logging
 import sys
 from collections.abc import Callable
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Final, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from cic_swarm.errors import CicError, ConfigError
 from cic_swarm.runtime.modes import MODES, get_mode
 from cic_swarm.scenario import DEFAULT_SCENARIO, embedded_scenarios, load_scenario
 
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_CODES: Final = {
+    EXIT_OK: "the run met its scenario (herding tolerance and every other bar)",
+    EXIT_FAILED: "the run missed its herding tolerance or another bar of its scenario",
+    EXIT_BAD_INPUT: "bad input, or a run that cannot complete (one line per problem)",
+    EXIT_INTERNAL: "internal error, a bug (one line naming the log file with the traceback)",
+    EXIT_INTERRUPTED: "interrupted (Ctrl-C); sim and up write a partial summary.json",
+}
+
 app = typer.Typer(
     name="cic-swarm",
-    help="Distributed multi-robot herding: Implicit Control + CO-DKF estimation, one process per robot over Zenoh.",
+    help="Distributed multi-robot herding: Implicit Control + CO-DKF estimation, one process per robot over Zenoh."
+    "\n\nExit codes: " + "; ".join(f"{c} {what}" for c, what in EXIT_CODES.items()) + ".",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
 )
+
+
+class Objective(StrEnum):
+    """The fusion objectives of :data:`cic_swarm.scenario.FUSION_OBJECTIVES` (a test keeps them equal)."""
+
+    trace_info = "trace_info"
+    trace_cov = "trace_cov"
+    logdet = "logdet"
+
+
 bench_app = typer.Typer(
     help="Benchmarks (ratios against a baseline measured in the same run).", no_args_is_help=True
 )
@@ -43,14 +67,67 @@ def _show_version(value: bool) -> None:
         raise typer.Exit()
 
 
+class LogLevel(StrEnum):
+    debug = "debug"
+    info = "info"
+    warning = "warning"
+    error = "error"
+
+
+class _StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """Writes to whatever ``sys.stderr`` is when a record is emitted (as :data:`logging.lastResort` does)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> Any:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: Any) -> None:
+        pass
+
+
+def _configure_logging(level: str) -> None:
+    """Log records of ``level`` and above to stderr, one line each (time, level, logger, message); ``up``
+    passes the level to every child, whose stderr is its log file. Other handlers of the root logger stay."""
+    root = logging.getLogger()
+    for h in [h for h in root.handlers if isinstance(h, _StderrHandler)]:
+        root.removeHandler(h)
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: %(message)s"))
+    root.addHandler(handler)
+    root.setLevel(level.upper())
+
+
 @app.callback()
 def _root(
     version: Annotated[
         bool,
         typer.Option("--version", callback=_show_version, is_eager=True, help="Print the version and exit."),
     ] = False,
+    verbose: Annotated[
+        int,
+        typer.Option(
+            "--verbose", "-v", count=True, help="More log output: -v info, -vv debug (default warning)."
+        ),
+    ] = 0,
+    log_level: Annotated[
+        LogLevel | None,
+        typer.Option(
+            "--log-level",
+            case_sensitive=False,
+            help="Log level (overrides -v). `up` passes it to every child process: see DIR/logs/*.log.",
+        ),
+    ] = None,
 ) -> None:
-    """Distributed multi-robot herding: Implicit Control + CO-DKF estimation, one process per robot over Zenoh."""
+    """Distributed multi-robot herding: Implicit Control + CO-DKF estimation, one process per robot over Zenoh.
+
+    Options before the command (`cic-swarm -v up`) apply to every command.
+    """
+    level = log_level.value if log_level is not None else ("warning", "info", "debug")[min(verbose, 2)]
+    _configure_logging(level)
 
 
 # Wide tables stay readable when the output is a file or a pipe (Rich would otherwise assume 80 columns).
@@ -59,9 +136,28 @@ err_console = Console(stderr=True)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+
+def _complete_scenario(incomplete: str) -> list[str]:
+    """Shell completion of a scenario argument: the embedded names (paths are the shell's own)."""
+    return [n for n in embedded_scenarios() if n.startswith(incomplete)]
+
+
 ScenarioArg = Annotated[
     str,
-    typer.Argument(help="An embedded scenario name (see `cic-swarm scenarios`) or a path to a TOML file."),
+    typer.Argument(
+        help="An embedded scenario name (see `cic-swarm scenarios`) or a path to a TOML file.",
+        autocompletion=_complete_scenario,
+    ),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        metavar="KEY=VALUE",
+        help="Override a scenario field by its dotted path, VALUE in TOML (repeatable; later ones win): "
+        "--set estimation.R=0.05 --set duration_s=10 --set 'evaders[0].position=[1.0, 2.0]'. "
+        "Checked like the file: an error names the field.",
+    ),
 ]
 OutOpt = Annotated[
     Path | None,
@@ -70,7 +166,8 @@ OutOpt = Annotated[
     ),
 ]
 SeedOpt = Annotated[
-    int | None, typer.Option("--seed", min=0, help="Override the scenario's seed (an integer ≥ 0).")
+    int | None,
+    typer.Option("--seed", min=0, help="Override the scenario's seed (an integer ≥ 0; before any --set)."),
 ]
 
 
@@ -98,15 +195,48 @@ def _writable_dir(path: Path) -> Path:
 
 
 def _fail(e: CicError) -> None:
-    err_console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
-    raise typer.Exit(2)
+    err_console.print("[red]error:[/red] " + escape(str(e)), highlight=False, soft_wrap=True)
+    raise typer.Exit(EXIT_BAD_INPUT)
+
+
+def _crash_log(e: BaseException) -> Path:
+    """Write the traceback of an unexpected exception (with the command line and versions) to a new file."""
+    import os
+    import platform
+    import tempfile
+    import traceback
+
+    from cic_swarm import __version__
+
+    fd, name = tempfile.mkstemp(prefix="cic-swarm-error-", suffix=".log")
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(f"command: {' '.join(sys.argv)}\n")
+        f.write(f"cic-swarm {__version__}, Python {platform.python_version()}, {platform.platform()}\n\n")
+        f.write("".join(traceback.format_exception(e)))
+    return Path(name)
 
 
 def _guard(fn: Callable[[], int]) -> None:
+    """Run a command body: its return value is the exit code; a CicError is bad input (exit 2, its message);
+    Ctrl-C is exit 130; anything else is a bug: one line naming the log file with the traceback, exit 3."""
     try:
         code = fn()
     except CicError as e:
         _fail(e)
+    except KeyboardInterrupt:
+        err_console.print("[yellow]interrupted[/yellow]")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    except (typer.Exit, typer.Abort, typer.BadParameter):
+        raise
+    except Exception as e:
+        log = _crash_log(e)
+        err_console.print(
+            f"[red]internal error:[/red] {escape(type(e).__name__)}: {escape(str(e).splitlines()[0] if str(e) else '')}"
+            f" — a bug in cic-swarm; the traceback is in {escape(str(log))} (exit {EXIT_INTERNAL})",
+            highlight=False,
+            soft_wrap=True,
+        )
+        raise typer.Exit(EXIT_INTERNAL) from None
     raise typer.Exit(code)
 
 
@@ -115,6 +245,7 @@ def sim(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
     seed: SeedOpt = None,
+    sets: SetOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """Run a scenario in one process (the reference run): progress, a verdict table, summary.json, timeseries.npz."""
@@ -125,7 +256,7 @@ def sim(
     from cic_swarm.sim import run_sim
 
     def go() -> int:
-        sc = load_scenario(scenario, seed=seed)
+        sc = load_scenario(scenario, seed=seed, overrides=sets or ())
         out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-sim")
         with Progress(
             TextColumn("[bold]{task.description}"),
@@ -148,25 +279,49 @@ def sim(
     _guard(go)
 
 
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON (one document on stdout) for scripts.")]
+
+
 @app.command()
-def scenarios() -> None:
+def scenarios(as_json: JsonOpt = False) -> None:
     """List the embedded scenarios (also in deploy/scenarios/)."""
+    import json
+
     from rich.table import Table
 
-    t = Table(title="Embedded scenarios")
-    for c in ("name", "herders × evaders", "duration", "control", "estimation"):
-        t.add_column(c, no_wrap=(c == "name"))
-    for name in embedded_scenarios():
-        s = load_scenario(name)
-        est = "—" if s.estimation is None else f"CO-DKF {s.estimation.fusion}"
-        t.add_row(
-            name + (" (default)" if name == DEFAULT_SCENARIO else ""),
-            f"{s.N} × {s.M}",
-            f"{s.duration_s:g} s",
-            s.herd.control,
-            est,
-        )
-    console.print(t)
+    def go() -> int:
+        rows: list[dict[str, Any]] = []
+        for name in embedded_scenarios():
+            s = load_scenario(name)
+            rows.append(
+                {
+                    "name": name,
+                    "default": name == DEFAULT_SCENARIO,
+                    "herders": s.N,
+                    "evaders": s.M,
+                    "duration_s": s.duration_s,
+                    "control": s.herd.control,
+                    "fusion": None if s.estimation is None else s.estimation.fusion,
+                }
+            )
+        if as_json:
+            typer.echo(json.dumps(rows, indent=2))
+            return 0
+        t = Table(title="Embedded scenarios")
+        for c in ("name", "herders × evaders", "duration", "control", "estimation"):
+            t.add_column(c, no_wrap=(c == "name"))
+        for r in rows:
+            t.add_row(
+                r["name"] + (" (default)" if r["default"] else ""),
+                f"{r['herders']} × {r['evaders']}",
+                f"{r['duration_s']:g} s",
+                r["control"],
+                "—" if r["fusion"] is None else f"CO-DKF {r['fusion']}",
+            )
+        console.print(t)
+        return 0
+
+    _guard(go)
 
 
 @app.command()
@@ -182,8 +337,15 @@ def plot(run_dir: Annotated[Path, typer.Argument(help="A run directory written b
     _guard(go)
 
 
+class ModeName(StrEnum):
+    """The modes of :data:`cic_swarm.runtime.modes.MODES`, as Typer choices (a test keeps them equal)."""
+
+    lockstep = "lockstep"
+    realtime = "realtime"
+
+
 ModeOpt = Annotated[
-    str,
+    ModeName,
     typer.Option("--mode", help="; ".join(f"{m.name}: {m.help}" for m in MODES.values()) + "."),
 ]
 RunOpt = Annotated[str, typer.Option("--run", help="Run id: several runs can share one network.")]
@@ -237,8 +399,9 @@ def _graceful_sigterm() -> None:
 def up(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
-    mode: ModeOpt = "lockstep",
+    mode: ModeOpt = ModeName.lockstep,
     seed: SeedOpt = None,
+    sets: SetOpt = None,
     run: Annotated[
         str | None,
         typer.Option("--run", help="Run id (default: run-<random>); monitors use it (list, echo)."),
@@ -251,7 +414,9 @@ def up(
         ),
     ] = None,
     zenoh_config: ZenohConfOpt = None,
-    roster_timeout: Annotated[float, typer.Option(help="Seconds to wait for every process to join.")] = 60.0,
+    roster_timeout: Annotated[
+        float, typer.Option(min=0.0, help="How long to wait for every process to join [s].")
+    ] = 60.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
 ) -> None:
     """A whole distributed run on this machine: a router, the world and one OS process per herder over Zenoh.
@@ -269,18 +434,20 @@ def up(
 
     def go() -> int:
         # every input is checked before anything is created or started
-        get_mode(mode)  # an unknown mode is a ConfigError naming the known ones
-        sc = load_scenario(scenario, seed=seed)
+        mode_name = get_mode(mode.value).name
+        sc = load_scenario(scenario, seed=seed, overrides=sets or ())
         run_id = {} if run is None else {"run": _named("--run", validate_run, run)}
         router = router_listen or loopback_endpoint()
         _named("--router-listen", lambda ep: BusConfig(mode="router", listen=(ep,)), router)
-        out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-{mode}")
+        out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-{mode_name}")
         cfg = UpConfig(
             scenario_ref=scenario,
             scenario=sc,
             out_dir=out_dir,
-            mode=mode,
+            mode=mode_name,
             seed=seed,
+            overrides=tuple(sets or ()),
+            log_level=logging.getLevelName(logging.getLogger().level).lower(),
             roster_timeout_s=roster_timeout,
             zenoh_config=zenoh_config,
             **run_id,
@@ -290,7 +457,7 @@ def up(
             return ZenohBus(_bus_config("client", None, connect, zenoh_config, False))
 
         err_console.print(
-            f"[bold]cic-swarm up[/bold] {sc.name}: router + world + {sc.N} herder processes ({mode})"
+            f"[bold]cic-swarm up[/bold] {sc.name}: router + world + {sc.N} herder processes ({mode_name})"
         )
         # one line, never wrapped, for scripts and for the monitoring commands (list/echo/hz --connect)
         err_console.print(f"run {cfg.run} router {router}", soft_wrap=True, highlight=False, markup=False)
@@ -333,11 +500,14 @@ def world(
     zenoh_config: ZenohConfOpt = None,
     multicast: MulticastOpt = False,
     seed: SeedOpt = None,
+    sets: SetOpt = None,
     autostart: Annotated[
         bool, typer.Option("--autostart", help="Start by itself once every herder has joined (no `up`).")
     ] = False,
-    mode: ModeOpt = "lockstep",
-    start_timeout: Annotated[float, typer.Option(help="Seconds to wait for the start.")] = 300.0,
+    mode: ModeOpt = ModeName.lockstep,
+    start_timeout: Annotated[
+        float, typer.Option(min=0.0, help="How long to wait for the start [s].")
+    ] = 300.0,
 ) -> None:
     """The world process: truth, sensors, the scenario queryable and the verdict (for several machines)."""
     from cic_swarm.scenario import scenario_text
@@ -346,15 +516,15 @@ def world(
 
     def go() -> int:
         _graceful_sigterm()
-        sc = load_scenario(scenario, seed=seed)
+        sc = load_scenario(scenario, seed=seed, overrides=sets or ())
         cfg = WorldConfig(
             run=run,
-            scenario_toml=scenario_text(scenario),
+            scenario_toml=scenario_text(scenario, sets or ()),  # what the agents fetch: with the overrides
             scenario_source=Path(scenario).name,
             seed=seed,
             out_dir=str(_writable_dir(out or Path("runs") / f"{sc.name}-{run}")),
             autostart=autostart,
-            mode=mode,
+            mode=mode.value,
             start_timeout_s=start_timeout,
         )
         with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast)) as bus:
@@ -377,7 +547,9 @@ def agent(
     zenoh_config: ZenohConfOpt = None,
     multicast: MulticastOpt = False,
     seed: SeedOpt = None,
-    join_timeout: Annotated[float, typer.Option(help="Seconds to wait for the world and the start.")] = 300.0,
+    join_timeout: Annotated[
+        float, typer.Option(min=0.0, help="How long to wait for the world and the start [s].")
+    ] = 300.0,
 ) -> None:
     """One herder process: fetches the scenario from the world, estimates, fuses, runs IC, commands itself."""
     from cic_swarm.agent.main import AgentConfig, run_agent
@@ -434,16 +606,27 @@ def list_cmd(
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
     listen_for: Annotated[
-        float, typer.Option("--for", help="Seconds to listen for statuses (world: 4 Hz, herders: ≥ 10 Hz).")
+        float,
+        typer.Option(
+            "--for", min=0.0, help="How long to listen for statuses [s] (world: 4 Hz, herders: ≥ 10 Hz)."
+        ),
     ] = 0.6,
+    as_json: JsonOpt = False,
 ) -> None:
-    """The roster of every run reachable from ENDPOINT: role, id, run, state, last heard."""
-    from cic_swarm.monitor import roster_table
+    """The live processes of every run reachable through --connect (a router or a peer of the run): run,
+    role, id, host, last state and when it was heard. No arguments; --json for scripts."""
+    import json
+
+    from cic_swarm.monitor import roster, roster_table
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
         with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
-            console.print(roster_table(bus, listen_for))
+            rows = roster(bus, listen_for)
+        if as_json:
+            typer.echo(json.dumps(rows, indent=2))
+        else:
+            console.print(roster_table(rows))
         return 0
 
     _guard(go)
@@ -455,7 +638,7 @@ def echo(
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
     count: Annotated[int, typer.Option(min=0, help="Stop after this many messages (0 = no limit).")] = 0,
-    timeout: Annotated[float, typer.Option(help="Stop after this many seconds (0 = no limit).")] = 0.0,
+    timeout: Annotated[float, typer.Option(min=0.0, help="Stop after this long [s] (0 = no limit).")] = 0.0,
 ) -> None:
     """Print every message on KEY as one JSON line (decoded and validated; bad ones are reported)."""
     from cic_swarm.monitor import echo_lines
@@ -475,8 +658,8 @@ def hz(
     key: Annotated[str, typer.Argument(help="A key expression.")],
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
-    window: Annotated[float, typer.Option(help="Averaging window [s].")] = 1.0,
-    duration: Annotated[float, typer.Option(help="Stop after this many seconds (0 = no limit).")] = 0.0,
+    window: Annotated[float, typer.Option(min=0.01, help="Averaging window [s].")] = 1.0,
+    duration: Annotated[float, typer.Option(min=0.0, help="Stop after this long [s] (0 = no limit).")] = 0.0,
 ) -> None:
     """Message rate and size on KEY, every window."""
     from cic_swarm.monitor import rate_lines
@@ -498,18 +681,29 @@ def bench_ic(
     """One IC step with analytic Jacobians vs central finite differences (5×5, 50×5), and sim real-time factors."""
     from cic_swarm.bench.ic import run_ic_bench
 
-    run_ic_bench(include_sim=not no_sim, console=console)
+    def go() -> int:
+        run_ic_bench(include_sim=not no_sim, console=console)
+        return 0
+
+    _guard(go)
 
 
 @bench_app.command("fusion")
 def bench_fusion(
-    dims: Annotated[str, typer.Option(help="Comma-separated state dimensions d.")] = "20,40,110",
-    neighbours: Annotated[str, typer.Option(help="Comma-separated neighbour counts k.")] = "2,3,4,5,6",
+    dims: Annotated[
+        str, typer.Option(help="Comma-separated state dimensions d (2 per entity: 2M + 2N).")
+    ] = "20,40,110",
+    neighbours: Annotated[
+        str,
+        typer.Option(help="Comma-separated neighbour counts k (priors fused, the herder's own included)."),
+    ] = "2,3,4,5,6",
     problems: Annotated[int, typer.Option(min=1, help="Random problems per (d, k) cell.")] = 3,
-    objective: Annotated[str, typer.Option(help="trace_cov | logdet | trace_info.")] = "trace_cov",
-    seed: Annotated[int, typer.Option(min=0)] = 0,
-    time_budget: Annotated[float, typer.Option(help="CVXPY wall-clock budget per cell [s].")] = 60.0,
-    memory_budget: Annotated[int, typer.Option(help="CVXPY address-space budget [MiB].")] = 4096,
+    objective: Annotated[
+        Objective, typer.Option(help="The fusion objective (co-dkf.md §4).")
+    ] = Objective.trace_cov,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the random problems (an integer ≥ 0).")] = 0,
+    time_budget: Annotated[float, typer.Option(min=0.0, help="CVXPY wall-clock budget per cell [s].")] = 60.0,
+    memory_budget: Annotated[int, typer.Option(min=64, help="CVXPY address-space budget [MiB].")] = 4096,
 ) -> None:
     """Fast fusion solver vs the CVXPY/Clarabel SDP on the same problems: time, ratio, objective difference, gap."""
     from cic_swarm.bench.fusion import render_fusion_table, run_fusion_bench
@@ -523,7 +717,7 @@ def bench_fusion(
                 f"--dims/--neighbours: expected comma-separated integers, got {dims!r} / {neighbours!r}"
             ) from None
         rows = run_fusion_bench(
-            d, k, problems, seed, time_budget, memory_budget, console, objective=objective
+            d, k, problems, seed, time_budget, memory_budget, console, objective=objective.value
         )
         console.print(render_fusion_table(rows, console))
         return 0
@@ -540,8 +734,10 @@ def bench_dkf(
     burn_in: Annotated[
         int | None, typer.Option(min=0, help="Initial steps left out of the statistics (default 50).")
     ] = None,
-    seed: Annotated[int, typer.Option(min=0)] = 0,
-    experiments: Annotated[str, typer.Option(help="1, 2 or 1,2.")] = "1,2",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the Monte Carlo runs (an integer ≥ 0).")] = 0,
+    experiments: Annotated[
+        str, typer.Option(help="Which of the paper's IV-B experiments: 1, 2 or 1,2 (comma-separated).")
+    ] = "1,2",
     workers: Annotated[
         int | None, typer.Option(min=0, help="Worker processes (default: all cores; 0 = this process).")
     ] = None,
@@ -566,7 +762,7 @@ def bench_dkf(
 @bench_app.command("runtime")
 def bench_runtime(
     herders: Annotated[str, typer.Option(help="Comma-separated herder counts.")] = "3,5,10",
-    duration: Annotated[float, typer.Option(min=0.5, help="Simulated seconds per run.")] = 10.0,
+    duration: Annotated[float, typer.Option(min=0.5, help="Simulated time per run [s].")] = 10.0,
     repeat: Annotated[
         int, typer.Option(min=1, help="Timed runs per mode and herder count; the median run is reported.")
     ] = 1,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from typing import Any
 
 from rich.table import Table
 
@@ -44,8 +45,10 @@ def _heard(
             )
 
 
-def roster_table(bus: Bus, listen_s: float = 1.0, clock: Clock | None = None) -> Table:
-    """Every live process of every run: role, id, run, state and when it was last heard (statuses)."""
+def roster(bus: Bus, listen_s: float = 1.0, clock: Clock | None = None) -> list[dict[str, Any]]:
+    """Every live process of every run, one dict each (sorted by run, role, id): ``run``, ``role``
+    (world | herder), ``id`` (herder index, None for the world), ``host``, ``state`` (its last status, e.g.
+    ``running t=12.3s``; None if not heard) and ``last_heard_s`` (seconds since that status; None)."""
     clock = clock if clock is not None else WallClock()
     heard: dict[tuple[str, str], tuple[float, str, str]] = {}
     inbox = EventInbox(clock)
@@ -56,22 +59,40 @@ def roster_table(bus: Bus, listen_s: float = 1.0, clock: Clock | None = None) ->
     ):
         alive = bus.roster(any_run("alive/**"), timeout_s=min(0.5, listen_s))
         _heard(inbox, until, clock, heard)
-    t = Table(title=f"{len(alive)} live processes")
-    for c in ("run", "role", "id", "host", "state", "last heard"):
-        t.add_column(c)
     now = clock.now()
+    rows = []
     for key in sorted(alive):
         run = run_of(key) or "?"
         tail = key.split("/alive/", 1)[-1]
         role, _, ident = tail.partition("/")
         seen = heard.get((run, tail))
+        rows.append(
+            {
+                "run": run,
+                "role": role,
+                "id": int(ident) if ident.isdigit() else None,
+                "host": (seen[2] or None) if seen else None,
+                "state": seen[1] if seen else None,
+                "last_heard_s": round(now - seen[0], 3) if seen else None,
+            }
+        )
+    rows.sort(key=lambda r: (r["run"], r["role"] != "world", r["id"] if r["id"] is not None else -1))
+    return rows
+
+
+def roster_table(rows: list[dict[str, Any]]) -> Table:
+    """The rows of :func:`roster` as a table: run, role, id, host, state, last heard."""
+    t = Table(title=f"{len(rows)} live processes")
+    for c in ("run", "role", "id", "host", "state", "last heard"):
+        t.add_column(c)
+    for r in rows:
         t.add_row(
-            run,
-            role,
-            ident or "—",
-            (seen[2] or "—") if seen else "—",
-            seen[1] if seen else "—",
-            f"{now - seen[0]:.1f} s ago" if seen else "—",
+            r["run"],
+            r["role"],
+            "—" if r["id"] is None else str(r["id"]),
+            r["host"] or "—",
+            r["state"] or "—",
+            "—" if r["last_heard_s"] is None else f"{r['last_heard_s']:.1f} s ago",
         )
     return t
 

@@ -866,8 +866,8 @@ def load_scenario(
 ) -> Scenario:
     """Load an embedded scenario by name (see :func:`embedded_scenarios`) or a TOML file by path.
 
-    ``seed`` replaces the file's seed before anything random (evader clouds, noise) is drawn; ``overrides``
-    (``KEY=VALUE``, as ``--set``) replace any field first (:func:`apply_overrides`).
+    ``overrides`` (``KEY=VALUE``, as ``--set``) replace any field (:func:`apply_overrides`), then ``seed``
+    replaces the seed — before anything random (evader clouds, noise) is drawn.
     """
     text, source = _read_source(name_or_path)
     return loads_scenario(text, source, seed=seed, overrides=overrides)
@@ -890,7 +890,7 @@ def loads_scenario(
             raise ConfigError(
                 f"the seed override must be ≥ 0, got {seed} (the scenario {source} is not at fault)"
             )
-        data["seed"] = seed
+        overrides = (*overrides, f"seed={seed}")  # after every other override: --seed wins over --set seed
     return parse_scenario(data, source, overrides=overrides)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import signal
 import site
@@ -32,6 +33,8 @@ from cic_swarm.transport.keys import Keys
 from cic_swarm.transport.messages import Start, Stop, WorldStatus, decode
 
 Progress = Callable[[float, float, str], None]
+
+_log = logging.getLogger("cic_swarm.supervisor")
 
 _EXIT_POLL_S = 0.02
 """How often a wait for a child's exit polls it (``Popen.wait`` itself polls at up to 50 ms)."""
@@ -82,6 +85,8 @@ class UpConfig:
     out_dir: Path
     mode: str = "lockstep"
     seed: int | None = None
+    overrides: tuple[str, ...] = ()  # ``--set KEY=VALUE``: the world applies them and serves the result
+    log_level: str | None = None  # every child's ``--log-level`` (their logs are DIR/logs/*.log)
     run: str = field(default_factory=lambda: "run-" + uuid.uuid4().hex[:8])
     roster_timeout_s: float = 60.0
     run_timeout_s: float | None = None  # default: generous multiple of the scenario duration
@@ -126,8 +131,9 @@ class Supervisor:
         logs.mkdir(parents=True, exist_ok=True)
         log = logs / f"{role}.log"
         fh = open(log, "wb")
+        level = [] if self.cfg.log_level is None else ["--log-level", self.cfg.log_level]
         proc = subprocess.Popen(
-            child_command(self.cfg.python, args),
+            child_command(self.cfg.python, [*level, *args]),
             stdout=fh,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
@@ -135,6 +141,7 @@ class Supervisor:
             env=child_env(os.environ),
         )
         fh.close()
+        _log.info("started %s (pid %d), log %s", role, proc.pid, log)
         child = Child(role, proc, log)
         self.children.append(child)
         return child
@@ -174,7 +181,9 @@ class Supervisor:
             "tcp/127.0.0.1:0",
             *self._zenoh_file(),
         ]
-        self._spawn("world", ["world", c.scenario_ref, *common, "--out", str(c.out_dir), *seed])
+        # the world applies the overrides and serves the scenario it runs: the agents fetch that one
+        sets = [a for o in c.overrides for a in ("--set", o)]
+        self._spawn("world", ["world", c.scenario_ref, *common, "--out", str(c.out_dir), *seed, *sets])
         for i in range(c.scenario.N):
             if i not in c.skip_herders:
                 self._spawn(f"herder-{i}", ["agent", *common, "--id", str(i), *seed])

@@ -208,6 +208,7 @@ class Agent:
         self.participants = set(start.herders)
         self.start_t0 = start.t0
         self.policy = get_mode(start.mode).agent(self.cfg.timing)
+        log.info("herder %d: start (%s) with herders %s", self.i, start.mode, sorted(self.participants))
         self._check_roster()
 
     def _on_alive(self, ev: LivelinessEvent) -> None:
@@ -233,6 +234,7 @@ class Agent:
         if not (self.participants <= self.alive and self.world_alive):
             return
         self.state = "running"
+        log.info("herder %d: running (every participant and the world are alive)", self.i)
         self._last_tick = self.clock.now()
         self.policy.begin(self)
         early, self.early = self.early, []
@@ -381,6 +383,7 @@ class Agent:
         pairs = {j: v[0] for j, v in got.items() if j in self.participants or j == self.i}
         positions = {j: v[1] for j, v in got.items() if j in pairs}
         self.core.fuse(p.prior, pairs, positions)
+        log.debug("herder %d: round %d fused the pairs of %s", self.i, p.r, sorted(pairs))
         age = max(max((v[2] - p.t_sent) * 1e3 for v in got.values()), 0.0)
         assert self.core.est is not None
         return p.r, float(nees(self.core.est, stack(p.tick.x, p.tick.u))), float(age)
@@ -552,6 +555,7 @@ def run_agent(config: AgentConfig, bus: Bus, clock: Clock | None = None) -> int:
         subscribe(ep, config.herder)  # before the token: whoever sees the token can reach the subscriptions
         deadline = clock.now() + config.join_timeout_s
         sc = fetch_scenario(ep, config, deadline)
+        log.info("herder %d: scenario %s from the world (%d × %d)", config.herder, sc.name, sc.N, sc.M)
         agent = Agent(config, sc, ep)
         warm_up(sc, config.herder, config.run)
         k = ep.keys
@@ -559,7 +563,9 @@ def run_agent(config: AgentConfig, bus: Bus, clock: Clock | None = None) -> int:
             bus.prepare(key)
         agent._deadline = deadline
         with bus.declare_token(k.alive_herder(agent.i)):
+            log.info("herder %d: joined run %s", agent.i, config.run)
             serve(agent, ep, clock)
+        log.info("herder %d: done, %d ticks processed", agent.i, agent.processed)
         return agent.processed
 
 

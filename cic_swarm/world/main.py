@@ -256,6 +256,7 @@ class World:
         self._t0 = self.stopwatch()
         self.policy = mode.world(self.cfg.timing)
         self._publish_roster()
+        log.info("run %s starts (%s) with herders %s", self.cfg.run, mode.name, sorted(self.live))
         self.policy.begin(self, start)
 
     def _on_stop(self, stop: Stop) -> None:
@@ -500,6 +501,12 @@ class World:
             write_outputs(Path(self.cfg.out_dir), summary, self.rec, self.series())
         if self.progress is not None:
             self.progress(self.K, self.K)
+        log.info(
+            "run %s done: %s, max error %.3f m",
+            self.cfg.run,
+            "success" if summary["success"] else "failed",
+            summary["final_error_max_m"],
+        )
         self.summary = summary
 
     # -- reporting --------------------------------------------------------------------------------------
@@ -627,6 +634,7 @@ def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict
             subscribe(ep)
             k = ep.keys
             with bus.declare_queryable(k.world_scenario, lambda _q: doc), bus.declare_token(k.alive_world):
+                log.info("serving scenario %s (%d × %d) on run %s", sc.name, sc.N, sc.M, config.run)
                 for key in [k.world_tick, k.world_truth, k.world_status] + [
                     k.herder_meas(i) for i in range(sc.N)
                 ]:

@@ -158,6 +158,14 @@ def test_monitoring_commands_on_a_live_run(tmp_path: Path) -> None:
         wait_for(listed, 60.0, "a roster with 3 reporting herders and a running world", step=0.2)
         assert "world" in listing["out"]
         run_id = re.search(r"run-[0-9a-f]{8}", listing["out"]).group(0)  # type: ignore[union-attr]
+        r = run_cli(["list", "--connect", endpoint, "--for", "1.0", "--json"], timeout=60)
+        rows = [row for row in json.loads(r.stdout) if row["run"] == run_id]
+        assert r.returncode == 0 and [(row["role"], row["id"]) for row in rows] == [
+            ("world", None),
+            ("herder", 0),
+            ("herder", 1),
+            ("herder", 2),
+        ]
         r = run_cli(
             [
                 "echo",

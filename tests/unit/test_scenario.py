@@ -258,8 +258,9 @@ def test_overrides_set_any_field_by_its_dotted_path_as_toml_values() -> None:
     e = load_scenario("paper-5x5-inverse", overrides=["estimation.R=0.05"])
     assert load_scenario("paper-5x5-inverse").estimation is None
     assert e.estimation is not None and e.estimation.R == 0.05
-    # later ones win; the seed override comes before them
+    # later ones win; the seed option (--seed) comes after them
     assert load_scenario("paper-5x5-inverse", overrides=["seed=3", "seed=4"]).seed == 4
+    assert load_scenario("paper-5x5-inverse", seed=1, overrides=["seed=3"]).seed == 1
 
 
 @pytest.mark.parametrize(

@@ -199,6 +199,25 @@ def _fail(e: CicError) -> None:
     raise typer.Exit(EXIT_BAD_INPUT)
 
 
+def _say_interrupted(out_dir: Path, duration_s: float, wrote: bool, what: str = "") -> None:
+    """After Ctrl-C: where the run stopped and what was written (the partial summary.json, if any)."""
+    import json
+
+    path = out_dir / "summary.json"
+    summary = json.loads(path.read_text(encoding="utf-8")) if wrote and path.is_file() else None
+    if summary is None:
+        err_console.print(f"[yellow]interrupted[/yellow] before the run started{what}: nothing written")
+    elif summary.get("complete", True):
+        err_console.print(f"[yellow]interrupted[/yellow] after the run ended{what}: {path} is whole")
+    else:
+        err_console.print(
+            f"[yellow]interrupted[/yellow] at t = {summary['sim_time_s']:.2f} s of {duration_s:g} s{what}: "
+            f'wrote the partial {path} ("complete": false) and {out_dir / "timeseries.npz"}',
+            highlight=False,
+            soft_wrap=True,
+        )
+
+
 def _crash_log(e: BaseException) -> Path:
     """Write the traceback of an unexpected exception (with the command line and versions) to a new file."""
     import os
@@ -251,30 +270,35 @@ def sim(
     """Run a scenario in one process (the reference run): progress, a verdict table, summary.json, timeseries.npz."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from cic_swarm.metrics import write_outputs
-    from cic_swarm.report import print_verdict
-    from cic_swarm.sim import run_sim
+    from cic_swarm.report import exit_code, print_verdict
+    from cic_swarm.sim import RunInterrupted, run_sim
 
     def go() -> int:
         sc = load_scenario(scenario, seed=seed, overrides=sets or ())
         out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-sim")
-        with Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            TextColumn("{task.fields[t]}"),
-            TimeRemainingColumn(),
-            console=err_console,
-            disable=quiet,
-            transient=True,
-        ) as prog:
-            task = prog.add_task(f"sim {sc.name}", total=sc.steps, t="")
-            result = run_sim(
-                sc, progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s")
-            )
-        write_outputs(out_dir, result.summary, result.recorder, result.series)
+        try:
+            with Progress(
+                TextColumn("[bold]{task.description}"),
+                BarColumn(),
+                TextColumn("{task.fields[t]}"),
+                TimeRemainingColumn(),
+                console=err_console,
+                disable=quiet,
+                transient=True,
+            ) as prog:
+                task = prog.add_task(f"sim {sc.name}", total=sc.steps, t="")
+                result = run_sim(
+                    sc, progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s")
+                )
+        except RunInterrupted as e:
+            if e.result is not None:
+                e.result.write(out_dir)
+            _say_interrupted(out_dir, sc.duration_s, e.result is not None)
+            return EXIT_INTERRUPTED
+        result.write(out_dir)
         print_verdict(result.summary, console)
         console.print(f"wrote {out_dir / 'summary.json'} and {out_dir / 'timeseries.npz'}")
-        return 0 if result.summary["success"] else 1
+        return exit_code(result.summary)
 
     _guard(go)
 
@@ -386,10 +410,13 @@ def _bus_config(
 
 
 def _graceful_sigterm() -> None:
-    """In a child process: SIGTERM → SystemExit, so `with` blocks close the Zenoh session cleanly."""
+    """In a child process: SIGTERM → SystemExit, so `with` blocks close the Zenoh session cleanly (and the
+    world writes what it has); a line on stderr marks the process's log."""
+    import os
     import signal
 
     def handler(signum: int, frame: Any) -> None:
+        os.write(2, f"cic-swarm: {signal.Signals(signum).name} received, stopping\n".encode())
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, handler)
@@ -427,7 +454,7 @@ def up(
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from cic_swarm.report import print_verdict
+    from cic_swarm.report import exit_code, print_verdict
     from cic_swarm.supervisor import UpConfig, run_up
     from cic_swarm.transport.keys import validate_run
     from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
@@ -479,13 +506,14 @@ def up(
                     lambda t, T, state: prog.update(task, completed=t, t=f"t = {t:6.1f} s  {state}"),
                 )
             except KeyboardInterrupt:
-                err_console.print("[yellow]interrupted: every child process was stopped[/yellow]")
-                raise typer.Exit(130) from None
+                # the world, stopped by SIGTERM, wrote what it had (a partial summary.json) before exiting
+                _say_interrupted(out_dir, sc.duration_s, True, what=" (every child process was stopped)")
+                return EXIT_INTERRUPTED
         print_verdict(summary, console)
         console.print(
             f"wrote {out_dir / 'summary.json'} and {out_dir / 'timeseries.npz'} (process logs in {out_dir / 'logs'})"
         )
-        return 0 if summary["success"] else 1
+        return exit_code(summary)
 
     _guard(go)
 
@@ -510,6 +538,7 @@ def world(
     ] = 300.0,
 ) -> None:
     """The world process: truth, sensors, the scenario queryable and the verdict (for several machines)."""
+    from cic_swarm.report import exit_code, passed
     from cic_swarm.scenario import scenario_text
     from cic_swarm.transport.zenoh_bus import ZenohBus
     from cic_swarm.world.main import WorldConfig, run_world
@@ -530,10 +559,10 @@ def world(
         with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast)) as bus:
             summary = run_world(cfg, bus)
         console.print(
-            f"world {run}: {'SUCCESS' if summary['success'] else 'FAILED'}, max error "
+            f"world {run}: {'SUCCESS' if passed(summary) else 'FAILED'}, max error "
             f"{summary['final_error_max_m']:.3f} m; wrote {cfg.out_dir}/summary.json"
         )
-        return 0 if summary["success"] else 1
+        return exit_code(summary)
 
     _guard(go)
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ import numpy as np
 
 from cic_swarm.core.estimator import stack
 from cic_swarm.core.models import Array
-from cic_swarm.scenario import Scenario
+from cic_swarm.scenario import TRACKING_SETTLE_S, Scenario
 
 
 @dataclass
@@ -33,6 +34,8 @@ class Recorder:
     u: Array = field(init=False)
     x_ref: Array = field(init=False)
     events: list[dict[str, Any]] = field(default_factory=list)
+    last_k: int = field(init=False, default=-1)
+    """The last tick recorded (−1 before the first): a run that was interrupted is summarised up to it."""
     _output_err: Array = field(init=False, repr=False)
     _member_err: Array = field(init=False, repr=False)
     _pending: list[int] = field(init=False, repr=False, default_factory=list)  # ticks with errors to derive
@@ -84,6 +87,7 @@ class Recorder:
         the goal split if due."""
         t = self.t[k]
         self.x[k], self.u[k] = x, u
+        self.last_k = max(self.last_k, k)
         y, ref, _, _ = goal.outputs(x, t)
         if goal.kind == "individual":
             self.x_ref[k] = ref  # the errors ‖x − x*‖ follow from x and x* when read
@@ -99,11 +103,6 @@ class Recorder:
             self.events.append({"t": float(t), "event": "split", "sizes": np.bincount(goal.groups).tolist()})
 
 
-TRACKING_SETTLE_S = 20.0
-"""The moving-reference tracking RMS is measured from this long after the references start moving (the
-transient of the switch excluded, implicit-control.md §7): RMS over time and evaders of ‖x_j − x*_j‖."""
-
-
 def settling_time(t: Array, err_max: Array, tol: float) -> float | None:
     """First time from which err_max stays below tol until the end; None if it is not below at the end."""
     below = err_max < tol
@@ -114,15 +113,27 @@ def settling_time(t: Array, err_max: Array, tol: float) -> float | None:
 
 
 def summarize(
-    rec: Recorder, *, mode: str, wall_time_s: float, extra: dict[str, Any] | None = None
+    rec: Recorder,
+    *,
+    mode: str,
+    wall_time_s: float,
+    extra: dict[str, Any] | None = None,
+    upto: int | None = None,
 ) -> dict[str, Any]:
-    """The summary dict (runtime.md §6 keys, plus checkpoints, tracking RMS and events)."""
+    """The summary dict (runtime.md §6 keys, plus checkpoints, tracking RMS and events).
+
+    ``upto``: the last tick to summarise — an interrupted run (``"complete": false``, ``success`` false, the
+    simulated time reached as ``sim_time_s``; checkpoints and the tracking RMS only where reached)."""
     s = rec.scenario
-    err_max = np.nanmax(rec.output_err, axis=1)
-    final = rec.output_err[-1]
+    complete = upto is None or upto >= s.steps
+    n = s.steps + 1 if complete else max(1, (upto or 0) + 1)
+    t, output_err, member_err = rec.t[:n], rec.output_err[:n], rec.member_err[:n]
+    err_max = np.nanmax(output_err, axis=1)
+    final = output_err[-1]
     final = final[~np.isnan(final)]
-    sim_time = float(rec.t[-1])
+    sim_time = float(t[-1])
     out: dict[str, Any] = {
+        "complete": complete,
         "scenario": s.name,
         "mode": mode,
         "seed": s.seed,
@@ -131,26 +142,46 @@ def summarize(
         "sim_time_s": sim_time,
         "wall_time_s": wall_time_s,
         "real_time_factor": sim_time / wall_time_s if wall_time_s > 0 else None,
-        "success": bool(np.all(final < s.tolerance_m)),
+        "success": complete and bool(np.all(final < s.tolerance_m)),
         "tolerance_m": s.tolerance_m,
         "control": s.herd.control,
         "final_error_m": final.tolist(),
         "final_error_max_m": float(final.max()),
-        "settling_time_s": settling_time(rec.t, err_max, s.tolerance_m),
-        "min_herder_evader_distance_m": float(rec.min_dist.min()),
-        "checkpoints": {f"{c:g}": float(err_max[round(c / s.dt_s)]) for c in s.checkpoints_s},
+        "settling_time_s": settling_time(t, err_max, s.tolerance_m),
+        "min_herder_evader_distance_m": float(rec.min_dist[:n].min()),
+        "checkpoints": {
+            f"{c:g}": float(err_max[round(c / s.dt_s)]) for c in s.checkpoints_s if round(c / s.dt_s) < n
+        },
     }
     refs = s.references()
     tracking_from = float(np.min(refs.start_s)) + TRACKING_SETTLE_S
     if s.herd.control == "individual" and tracking_from <= sim_time:
-        sel = rec.t >= tracking_from
-        out["tracking_rms_m"] = float(np.sqrt(np.mean(rec.member_err[sel] ** 2)))
+        sel = t >= tracking_from
+        out["tracking_rms_m"] = float(np.sqrt(np.mean(member_err[sel] ** 2)))
         out["tracking_from_s"] = tracking_from
     if s.herd.control != "individual":
-        out["member_final_error_m"] = rec.member_err[-1].tolist()
+        out["member_final_error_m"] = member_err[-1].tolist()
+    out["bars"] = _bars(s, out.get("tracking_rms_m"), err_max)
+    out["bars_met"] = all(b["met"] for b in out["bars"])
     out["events"] = rec.events
     if extra:
         out.update(extra)
+    return out
+
+
+def _bars(s: Scenario, tracking_rms: float | None, err_max: Array) -> list[dict[str, Any]]:
+    """The scenario's ``[bars]`` against the run: one {bar, limit, value, met} each (value None where the
+    run did not reach it — interrupted — which does not meet it)."""
+    out: list[dict[str, Any]] = []
+
+    def bar(name: str, limit: float, value: float | None) -> None:
+        out.append({"bar": name, "limit": limit, "value": value, "met": value is not None and value < limit})
+
+    if s.bars.tracking_rms_m is not None:
+        bar("tracking_rms_m", s.bars.tracking_rms_m, tracking_rms)
+    for t_s, below in s.bars.max_error_at:
+        k = round(t_s / s.dt_s)
+        bar(f"max_error_at_{t_s:g}s_m", below, float(err_max[k]) if k < err_max.shape[0] else None)
     return out
 
 
@@ -164,25 +195,38 @@ def _finite_or_none(v: Any) -> Any:
     return v
 
 
+def timeseries(rec: Recorder, extra_series: dict[str, Array], upto: int | None = None) -> dict[str, Array]:
+    """The arrays of DIR/timeseries.npz (README, *timeseries.npz*): the truth and errors at every tick
+    0..K (or 0..``upto``, for an interrupted run) and the extra (estimation) series."""
+    n = None if upto is None else upto + 1
+    return {
+        "t": rec.t[:n],
+        "x": rec.x[:n],
+        "u": rec.u[:n],
+        "x_ref": rec.x_ref[:n],
+        "output_err": rec.output_err[:n],
+        "member_err": rec.member_err[:n],
+        "min_dist": rec.min_dist[:n],
+        **extra_series,
+    }
+
+
 def write_outputs(
-    out_dir: Path, summary: dict[str, Any], rec: Recorder, extra_series: dict[str, Array]
+    out_dir: Path,
+    summary: dict[str, Any],
+    rec: Recorder,
+    extra_series: dict[str, Array],
+    upto: int | None = None,
 ) -> None:
-    """Write DIR/summary.json (non-finite numbers as null) and DIR/timeseries.npz (t, x, u, x_ref, errors, and
-    any extra series)."""
+    """Write DIR/summary.json (non-finite numbers as null) and DIR/timeseries.npz (:func:`timeseries`;
+    ``upto``: the last tick an interrupted run reached). The summary is written last, through a temporary
+    file, so a summary.json is always whole."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_dir / "timeseries.npz", **timeseries(rec, extra_series, upto))  # type: ignore[arg-type]  # numpy's stub types **kwds as bool
     text = json.dumps(_finite_or_none(summary), indent=2, allow_nan=False)
-    (out_dir / "summary.json").write_text(text + "\n", encoding="utf-8")
-    np.savez_compressed(
-        out_dir / "timeseries.npz",
-        t=rec.t,
-        x=rec.x,
-        u=rec.u,
-        x_ref=rec.x_ref,
-        output_err=rec.output_err,
-        member_err=rec.member_err,
-        min_dist=rec.min_dist,
-        **extra_series,  # type: ignore[arg-type]  # numpy's stub types **kwds as bool
-    )
+    tmp = out_dir / "summary.json.tmp"
+    tmp.write_text(text + "\n", encoding="utf-8")
+    tmp.replace(out_dir / "summary.json")
 
 
 @dataclass
@@ -283,17 +327,21 @@ class EstimationRecorder:
             out.append({**entry, "rounds": int(ok[0]) + 1 if ok.size else None})
         return out
 
-    def series(self, noise_std: float) -> dict[str, Array]:
-        with np.errstate(all="ignore"):
+    def series(self, noise_std: float, upto: int | None = None) -> dict[str, Array]:
+        """The estimation arrays of timeseries.npz, one row per round (those up to tick ``upto`` if given)."""
+        n = None if upto is None else upto // self.round_every + 1
+        x, u, nees_ = self.rmse_x[:n], self.rmse_u[:n], self.nees[:n]
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a round nobody reported (realtime): NaN
             return {
-                "est_t": self.times(),
-                "est_rmse_evaders": np.nanmean(self.rmse_x, axis=1),
-                "est_rmse_herders": np.nanmean(self.rmse_u, axis=1),
-                "est_rmse_evaders_per_herder": self.rmse_x,
-                "est_rmse_herders_per_herder": self.rmse_u,
+                "est_t": self.times()[:n],
+                "est_rmse_evaders": np.nanmean(x, axis=1),
+                "est_rmse_herders": np.nanmean(u, axis=1),
+                "est_rmse_evaders_per_herder": x,
+                "est_rmse_herders_per_herder": u,
                 "est_noise_std": np.array(noise_std),
-                "nees_k": np.arange(self.nees.shape[0], dtype=np.int64) * self.round_every,  # round ticks
-                "nees": self.nees,
+                "nees_k": np.arange(nees_.shape[0], dtype=np.int64) * self.round_every,  # round ticks
+                "nees": nees_,
             }
 
 

@@ -19,21 +19,57 @@ def _fmt(v: Any, unit: str = "", digits: int = 3) -> str:
     return f"{v}{unit}"
 
 
+BAR_LABELS = {"tracking_rms_m": "moving-reference tracking RMS"}
+
+
+def _bar_label(name: str) -> str:
+    if name in BAR_LABELS:
+        return BAR_LABELS[name]
+    if name.startswith("max_error_at_") and name.endswith("s_m"):
+        return f"max error at {name[len('max_error_at_') : -len('s_m')]} s"
+    return name
+
+
+def passed(summary: dict[str, Any]) -> bool:
+    """Whether the run met its scenario: whole, within its herding tolerance, and every other bar met."""
+    return bool(summary.get("complete", True) and summary["success"] and summary.get("bars_met", True))
+
+
+def exit_code(summary: dict[str, Any]) -> int:
+    """The command's exit code for a finished run: 0 if it met its scenario (:func:`passed`), else 1."""
+    return 0 if passed(summary) else 1
+
+
+def _verdict(s: dict[str, Any]) -> str:
+    what = "(sub-)herd centroid" if s.get("control", "individual") != "individual" else "evader"
+    within = f"every {what} within {s['tolerance_m']} m of its target at t = {s['sim_time_s']:g} s"
+    if not s.get("complete", True):
+        return f"[yellow]INTERRUPTED[/yellow] at t = {s['sim_time_s']:g} s: no verdict"
+    if not s["success"]:
+        return (
+            f"[red]FAILED[/red]: some {what} is farther than {s['tolerance_m']} m from its target at the end"
+        )
+    missed = [b for b in s.get("bars", []) if not b["met"]]
+    if missed:
+        names = ", ".join(_bar_label(b["bar"]) for b in missed)
+        return f"[red]FAILED[/red] a bar of the scenario ({escape(names)}), though {within}"
+    bars = " and every bar of the scenario met" if s.get("bars") else ""
+    return f"[green]SUCCESS[/green]: {within}{bars}"
+
+
 def verdict_table(summary: dict[str, Any]) -> Table:
     s = summary
-    ok = s["success"]
     title = f"{s['scenario']} — {s['mode']} — seed {s['seed']}"
     t = Table(title=title, show_header=False, title_justify="left")
     t.add_column("metric", style="bold")
     t.add_column("value")
     t.add_row("herders × evaders", f"{s['herders']} × {s['evaders']}")
     what = "(sub-)herd centroid" if s.get("control", "individual") != "individual" else "evader"
-    t.add_row(
-        "verdict",
-        f"[green]SUCCESS[/green]: every {what} within {s['tolerance_m']} m of its target at t = {s['sim_time_s']:g} s"
-        if ok
-        else f"[red]FAILED[/red]: some {what} is farther than {s['tolerance_m']} m from its target at the end",
-    )
+    t.add_row("verdict", _verdict(s))
+    for b in s.get("bars", []):
+        mark = "[green]met[/green]" if b["met"] else "[red]missed[/red]"
+        value = "not reached" if b["value"] is None else f"{b['value']:.4f} m"
+        t.add_row(f"bar: {_bar_label(b['bar'])} < {b['limit']:g} m", f"{value} — {mark}")
     errs = ", ".join(f"{e:.3f}" for e in s["final_error_m"])
     t.add_row(
         escape(f"final {what} errors [m]"),

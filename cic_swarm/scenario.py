@@ -40,6 +40,10 @@ HERD_CONTROLS = ("individual", "centroid", "centroid_exact")
 
 _T = TypeVar("_T")
 
+TRACKING_SETTLE_S = 20.0
+"""The moving-reference tracking RMS is measured from this long after the references start moving (the
+transient of the switch excluded, implicit-control.md §7): RMS over time and evaders of ‖x_j − x*_j‖."""
+
 
 @dataclass(frozen=True)
 class ReferenceSpec:
@@ -102,6 +106,18 @@ class HerdSpec:
 
 
 @dataclass(frozen=True)
+class BarsSpec:
+    """Pass bars of a scenario besides ``tolerance_m`` (the ``[bars]`` table; implicit-control.md §7): a run
+    that misses one fails, even within its tolerance at the end."""
+
+    tracking_rms_m: float | None = None  # the moving-reference tracking RMS (``tracking_rms_m``) below this
+    max_error_at: tuple[tuple[float, float], ...] = ()  # (t [s], bar [m]): the max error at t below the bar
+
+    def __bool__(self) -> bool:
+        return self.tracking_rms_m is not None or bool(self.max_error_at)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole herding scenario. ``evaders`` and ``herders`` are always explicit (clouds and rings expanded)."""
 
@@ -120,6 +136,7 @@ class Scenario:
     checkpoints_s: tuple[float, ...] = ()
     network: NetworkSpec | None = None
     faults: tuple[FaultSpec, ...] = ()
+    bars: BarsSpec = field(default_factory=BarsSpec)
     source: str = "<memory>"
 
     @property
@@ -465,6 +482,7 @@ def parse_scenario(
     network = _collecting(p, lambda: _network(top), None)
     no_faults: tuple[FaultSpec, ...] = ()
     faults = _collecting(p, lambda: _faults(top, len(herders), duration), no_faults)
+    bars = _collecting(p, lambda: _bars(top, duration, evs), BarsSpec())
     top.done()
     if p.items:
         raise p.error(_override_tag(overrides))
@@ -484,6 +502,7 @@ def parse_scenario(
         checkpoints_s=checkpoints,
         network=network,
         faults=faults,
+        bars=bars,
         source=source,
     )
     _validate_scenario(s)
@@ -714,6 +733,31 @@ def _groups(ft: _Reader, n_herders: int) -> tuple[tuple[int, ...], ...]:
     if sorted(seen) != list(range(n_herders)) and not ft.failed("groups"):
         ft.report("groups", f"must list every herder 0 … {n_herders - 1} exactly once, got {raw}")
     return tuple(tuple(g) for g in raw)
+
+
+def _bars(top: _Reader, duration: float, evaders: list[EvaderSpec]) -> BarsSpec:
+    """The ``[bars]`` table: ``tracking_rms_m`` and ``max_error_at = [{ t_s, below_m }, …]``."""
+    bt = top.table("bars")
+    if bt is None:
+        return BarsSpec()
+    tracking = bt.number("tracking_rms_m", None, positive=True)
+    if tracking is not None and not bt.failed("tracking_rms_m") and not top.failed("duration_s", "evaders"):
+        refs = [e.reference.start_s for e in evaders if e.reference is not None]
+        if not refs or min(refs) + TRACKING_SETTLE_S > duration:
+            bt.report(
+                "tracking_rms_m",
+                f"needs a moving reference that starts at least {TRACKING_SETTLE_S:g} s before the end"
+                " (the tracking RMS is measured from then)",
+            )
+    at: list[tuple[float, float]] = []
+    for r in bt.tables("max_error_at"):
+        t_s, below = r.number("t_s", nonneg=True), r.number("below_m", positive=True)
+        r.done()
+        if not r.failed("t_s") and not top.failed("duration_s") and t_s > duration:
+            r.report("t_s", f"must lie in [0, duration_s={duration}], got {t_s}")
+        at.append((t_s, below))
+    bt.done()
+    return BarsSpec(tracking, tuple(at))
 
 
 def _validate_scenario(s: Scenario) -> None:

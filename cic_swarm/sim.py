@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from cic_swarm.agent.herder import HerderCore, TeamCommand
@@ -19,7 +20,7 @@ from cic_swarm.agent.main import Agent, AgentConfig
 from cic_swarm.agent.main import subscribe as agent_subscribe
 from cic_swarm.core.models import Array
 from cic_swarm.errors import RunError
-from cic_swarm.metrics import Recorder
+from cic_swarm.metrics import Recorder, timeseries, write_outputs
 from cic_swarm.runtime.clock import Stopwatch, VirtualClock, stopwatch
 from cic_swarm.runtime.endpoint import Endpoint
 from cic_swarm.runtime.loop import DelayModel, VirtualRun
@@ -36,9 +37,31 @@ SIM_RUN = "sim"
 
 @dataclass
 class RunResult:
+    """What :func:`run_sim` returns: the summary (the keys of summary.json), the world's recorder (the truth
+    and errors at every tick) and the estimation series; :meth:`timeseries` and :meth:`write` give the
+    arrays and the files that ``cic-swarm sim`` writes."""
+
     summary: dict[str, Any]
     recorder: Recorder
     series: dict[str, Array]
+    upto: int | None = None  # the last tick reached, when the run was interrupted
+
+    def timeseries(self) -> dict[str, Array]:
+        """The arrays of timeseries.npz by name (README, *timeseries.npz*: dimensions and units)."""
+        return timeseries(self.recorder, self.series, self.upto)
+
+    def write(self, out_dir: Path) -> None:
+        """Write ``out_dir/summary.json`` and ``out_dir/timeseries.npz``."""
+        write_outputs(out_dir, self.summary, self.recorder, self.series, self.upto)
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """:func:`run_sim` was interrupted (Ctrl-C): ``result`` is the partial run (``"complete": false``, the
+    simulated time reached), or None if it was interrupted before its first step."""
+
+    def __init__(self, result: RunResult | None) -> None:
+        super().__init__("interrupted")
+        self.result = result
 
 
 @dataclass
@@ -150,16 +173,30 @@ def run_sim(
     clock: Stopwatch = stopwatch,
     record_problems: list[Array] | None = None,
 ) -> RunResult:
-    """Run a whole scenario in this process; ``progress(k, K)`` is called every 1 % of the run.
+    """Run a whole scenario in this process; ``progress(k, K)`` is called every 1 % of the run. Ctrl-C
+    raises :class:`RunInterrupted` (a KeyboardInterrupt) that holds the partial result.
 
     ``clock`` measures the wall time; ``record_problems``, when given a list, receives every fusion problem
     (k, d, d) solved (for tests and benchmarks).
     """
     t0 = clock()
     swarm = build_swarm(scenario, stopwatch=clock, progress=progress, record_problems=record_problems)
-    summary = swarm.run()
+    upto: int | None = None
+    try:
+        summary = swarm.run()
+    except KeyboardInterrupt:
+        partial = swarm.world.write_partial()
+        if partial is None:
+            raise RunInterrupted(None) from None
+        summary, upto = partial, swarm.world.rec.last_k
+        result = RunResult(summary, swarm.world.rec, swarm.world.series(upto), upto)
+        _timing(summary, clock() - t0)
+        raise RunInterrupted(result) from None
+    _timing(summary, clock() - t0)
+    return RunResult(summary, swarm.world.rec, swarm.world.series())
+
+
+def _timing(summary: dict[str, Any], wall: float) -> None:
     summary["mode"] = "sim"
-    wall = clock() - t0
     summary["wall_time_s"] = wall
     summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else None
-    return RunResult(summary, swarm.world.rec, swarm.world.series())

@@ -224,6 +224,8 @@ class Supervisor:
     # -- the run ----------------------------------------------------------------------------------------
     def run(self, progress: Progress | None = None) -> dict[str, Any]:
         c = self.cfg
+        # a summary.json in DIR is this run's (a partial one after Ctrl-C), never a previous run's
+        (c.out_dir / "summary.json").unlink(missing_ok=True)
         self.start_router()
         with self.open_bus() as bus:
             self.start_children()

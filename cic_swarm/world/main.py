@@ -42,7 +42,7 @@ from cic_swarm.runtime.clock import Clock, Stopwatch, WallClock, stopwatch
 from cic_swarm.runtime.endpoint import Endpoint, Event, Lost
 from cic_swarm.runtime.loop import serve
 from cic_swarm.runtime.modes import Timing, WorldPolicy, get_mode
-from cic_swarm.scenario import Scenario, loads_scenario
+from cic_swarm.scenario import EstimationSpec, Scenario, loads_scenario
 from cic_swarm.transport.bus import Bus, LivelinessEvent
 from cic_swarm.transport.messages import (
     Command,
@@ -509,6 +509,21 @@ class World:
         )
         self.summary = summary
 
+    def write_partial(self) -> dict[str, Any] | None:
+        """After an interrupt: the summary of the ticks recorded so far (``"complete": false``, the simulated
+        time reached), written to out_dir like a whole one; None if the run had not started or is over."""
+        k = self.rec.last_k
+        if self.done or self.policy is None or k < 0:
+            return None
+        self.close_all_rounds()
+        summary = self._summary(self.stopwatch() - self._t0, upto=k)
+        if self.cfg.out_dir:
+            write_outputs(Path(self.cfg.out_dir), summary, self.rec, self.series(upto=k), upto=k)
+        log.warning(
+            "run %s interrupted at t = %.2f s: partial summary written", self.cfg.run, summary["sim_time_s"]
+        )
+        return summary
+
     # -- reporting --------------------------------------------------------------------------------------
     def _status(self, state: str, **detail: Any) -> None:
         now = self.clock.now()
@@ -524,7 +539,7 @@ class World:
         )
         self.ep.publish(self.keys.world_status, msg)
 
-    def _summary(self, wall: float) -> dict[str, Any]:
+    def _summary(self, wall: float, upto: int | None = None) -> dict[str, Any]:
         c = self.count
         herders_rejected = sum(self.agent_rejected.values())
         extra: dict[str, Any] = {
@@ -549,17 +564,33 @@ class World:
             },
         }
         events = sorted(self.events + self._scheduled_events(), key=lambda e: e["t"])
+        if upto is not None:  # an interrupted run: what happened until then
+            events = [e for e in events if e["t"] <= upto * self.dt + 1e-9]
         extra["faults"] = self._fault_summary(events)
         est = self.sc.estimation
         if self.erec is not None and est is not None:
-            noise = float(np.sqrt(est.R))
-            extra["estimation"] = self.erec.summary(noise, 2 * (self.sc.M + self.sc.N))
-            extra["estimation"]["reconverge_rounds"] = self.erec.reconverge_rounds(events, noise)
-            extra["fusion"] = fusion_summary(est.solver, est.fusion, self.fusion)
-            extra["linearisation"] = est.linearisation
-        s = summarize(self.rec, mode=self.mode, wall_time_s=wall, extra=extra)
+            extra.update(self._estimation_summary(est, events, upto))
+        s = summarize(self.rec, mode=self.mode, wall_time_s=wall, extra=extra, upto=upto)
         s["events"] = sorted(s["events"] + events, key=lambda e: e["t"])
         return s
+
+    def _estimation_summary(
+        self, est: EstimationSpec, events: list[dict[str, Any]], upto: int | None
+    ) -> dict[str, Any]:
+        """``estimation.*``, ``fusion.*`` and ``linearisation`` (an interrupted run before its first round has
+        no ``estimation``)."""
+        assert self.erec is not None
+        out: dict[str, Any] = {}
+        noise = float(np.sqrt(est.R))
+        try:
+            out["estimation"] = self.erec.summary(noise, 2 * (self.sc.M + self.sc.N))
+            out["estimation"]["reconverge_rounds"] = self.erec.reconverge_rounds(events, noise)
+        except ValueError:
+            if upto is None:
+                raise
+        out["fusion"] = fusion_summary(est.solver, est.fusion, self.fusion)
+        out["linearisation"] = est.linearisation
+        return out
 
     def _scheduled_events(self) -> list[dict[str, Any]]:
         """The scenario's partitions that began (and ended) within the run, as events."""
@@ -594,11 +625,11 @@ class World:
             "rounds_without_every_neighbour": sum(self.agent_missed_rounds.values()),
         }
 
-    def series(self) -> dict[str, Array]:
-        """The estimation time series for timeseries.npz (empty without estimation)."""
+    def series(self, upto: int | None = None) -> dict[str, Array]:
+        """The estimation time series for timeseries.npz (empty without estimation; to tick ``upto``)."""
         if self.erec is None or self.sc.estimation is None:
             return {}
-        return self.erec.series(float(np.sqrt(self.sc.estimation.R)))
+        return self.erec.series(float(np.sqrt(self.sc.estimation.R)), upto)
 
 
 def _fusion_record(st: HerderStatus) -> FusionRecord:
@@ -643,6 +674,11 @@ def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict
             assert world.summary is not None
             return world.summary
         except BaseException as e:
+            if isinstance(e, KeyboardInterrupt | SystemExit):  # Ctrl-C, or SIGTERM (from `up`)
+                try:
+                    world.write_partial()
+                except Exception:
+                    log.exception("could not write the partial summary")
             with contextlib.suppress(Exception):
                 msg = WorldStatus(
                     run=config.run,

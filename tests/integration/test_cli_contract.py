@@ -173,3 +173,33 @@ def test_sim_set_overrides_scenario_fields_and_bad_ones_exit_2_naming_the_field(
 def test_set_is_on_the_commands_that_load_a_scenario(command: str) -> None:
     r = runner.invoke(app, [command, "--help"], terminal_width=200)
     assert "--set" in r.output and "KEY=VALUE" in r.output
+
+
+def test_a_run_within_its_tolerance_that_misses_another_bar_is_not_a_success(tmp_path: Path) -> None:
+    """The 3×3 herd with its references moving from t = 0, a generous tolerance, and a tracking bar it cannot
+    meet: every evader is within tolerance at the end, yet the run failed its scenario (exit 1)."""
+    sets = [
+        "duration_s=22",
+        "tolerance_m=5.0",
+        "checkpoints_s=[]",
+        "bars.max_error_at=[]",
+        "bars.tracking_rms_m=0.0001",
+        *(f"evaders[{j}].reference.start_s=0.0" for j in range(3)),
+    ]
+    out = tmp_path / "bar"
+    args = [a for o in sets for a in ("--set", o)]
+    r = runner.invoke(
+        app, ["sim", "paper-3x3-heterogeneous", *args, "--quiet", "--out", str(out)], terminal_width=200
+    )
+    s = json.loads((out / "summary.json").read_text())
+    assert s["success"] is True and s["final_error_max_m"] < 5.0  # within the herding tolerance …
+    assert s["bars"] == [
+        {"bar": "tracking_rms_m", "limit": 0.0001, "value": s["tracking_rms_m"], "met": False}
+    ]
+    assert s["bars_met"] is False  # … but not within its tracking bar
+    assert r.exit_code == 1, r.output
+    verdict = next(line for line in r.output.splitlines() if "verdict" in line)
+    assert (
+        "SUCCESS" not in verdict and "FAILED a bar of the scenario (moving-reference tracking RMS)" in verdict
+    )
+    assert "missed" in r.output

@@ -65,11 +65,20 @@ def test_3x3_heterogeneous_moving_reference_rms(runs: dict[str, dict]) -> None:
     assert s["tracking_rms_m"] < 0.03
     assert s["tracking_rms_m"] == pytest.approx(0.0141, abs=0.001)
     assert s["success"] and s["final_error_max_m"] < 0.005
+    # the spec's bars are the scenario's own ([bars]), part of the verdict
+    assert [(b["bar"], b["limit"], b["met"]) for b in s["bars"]] == [
+        ("tracking_rms_m", 0.03, True),
+        ("max_error_at_60s_m", 0.05, True),
+    ]
+    assert s["bars"][0]["value"] == s["tracking_rms_m"] and s["bars_met"] is True
 
 
 def test_massive_centroid_then_split(runs: dict[str, dict]) -> None:
     s = runs["paper-massive-50x5"]
     assert s["checkpoints"]["60"] < 0.5  # centroid before the split
+    assert s["bars"] == [
+        {"bar": "max_error_at_60s_m", "limit": 0.5, "value": s["checkpoints"]["60"], "met": True}
+    ]
     assert s["events"] and s["events"][0]["event"] == "split" and s["events"][0]["t"] == 60.0
     assert len(s["final_error_m"]) == 2 and max(s["final_error_m"]) < 1.0
     assert 0.4 < min(s["final_error_m"])  # the centroid model's steady offset (spec: ≈ 0.6 m)

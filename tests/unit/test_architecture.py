@@ -989,6 +989,9 @@ def check_exceptions(sources: Mapping[str, str]) -> list[Violation]:
             continue
         if name.startswith("_"):
             continue  # a module's private control-flow exception: it never reaches a caller
+        if "KeyboardInterrupt" in anc:
+            continue  # an interrupt carrying a partial result (sim.RunInterrupted) is not an error:
+            # deriving from Exception (CicError) would let `except Exception` swallow Ctrl-C
         if "CicError" not in anc:
             bad(f"{name} must derive from CicError (the base of every error cic_swarm raises on purpose)")
         if not (anc & (builtin_exc - BROAD)):

@@ -1,0 +1,60 @@
+"""Ctrl-C of a run: what was simulated is summarised (``"complete": false``, the simulated time reached) and
+written like a whole run; a whole run says ``"complete": true``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cic_swarm.scenario import load_scenario
+from cic_swarm.sim import RunInterrupted, run_sim
+
+SETS = ["duration_s=4", "checkpoints_s=[1.0, 3.0]"]
+
+
+def _interrupt_at(k_stop: int):  # type: ignore[no-untyped-def]
+    def progress(k: int, K: int) -> None:
+        if k >= k_stop:
+            raise KeyboardInterrupt
+
+    return progress
+
+
+def test_an_interrupted_sim_gives_its_partial_result(tmp_path: Path) -> None:
+    sc = load_scenario("paper-cic-5x5-inverse", overrides=SETS)
+    with pytest.raises(RunInterrupted) as ei:
+        run_sim(sc, progress=_interrupt_at(200))
+    assert isinstance(ei.value, KeyboardInterrupt)
+    r = ei.value.result
+    assert r is not None and r.upto is not None
+    s = r.summary
+    assert s["complete"] is False and s["success"] is False and s["mode"] == "sim"
+    assert 2.0 <= s["sim_time_s"] < 4.0 and s["sim_time_s"] == pytest.approx(r.upto * sc.dt_s)
+    assert list(s["checkpoints"]) == ["1"]  # 3 s not reached
+    assert s["estimation"]["rmse_evaders_m"] < 0.3  # the estimation up to there
+    r.write(tmp_path)
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    assert on_disk["complete"] is False and on_disk["sim_time_s"] == s["sim_time_s"]
+    ts = np.load(tmp_path / "timeseries.npz")
+    assert ts["t"].shape == (r.upto + 1,) and ts["t"][-1] == pytest.approx(s["sim_time_s"])
+    assert ts["x"].shape[0] == r.upto + 1 and np.all(np.isfinite(ts["output_err"]))
+    assert ts["est_t"][-1] <= s["sim_time_s"] and np.all(np.isfinite(ts["est_rmse_evaders"]))
+    # the same ticks as the whole run's (an interrupt changes nothing before it)
+    whole = run_sim(sc)
+    assert whole.summary["complete"] is True
+    np.testing.assert_array_equal(ts["x"], whole.recorder.x[: r.upto + 1])
+
+
+def test_an_interrupt_at_the_first_step_summarises_that_step() -> None:
+    sc = load_scenario("paper-5x5-inverse", overrides=["duration_s=1", "checkpoints_s=[]"])
+
+    def stop_at_once(k: int, K: int) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(RunInterrupted) as ei:  # (progress is first called at k = 0, after the first step)
+        run_sim(sc, progress=stop_at_once)
+    r = ei.value.result
+    assert r is not None and r.upto == 0 and r.summary["sim_time_s"] == 0.0

@@ -384,7 +384,9 @@ _INNER = (
 
 LAYERS: dict[str, tuple[str, ...]] = {
     # module (and its submodules) → the project modules it may import, as strict as today's code allows
-    "cic_swarm": (),  # the package's __init__ (exactly; not its submodules)
+    # the package's __init__ (exactly; not its submodules): the Python API's facade, imported when first used
+    # (for type checkers only at import time), so that `import cic_swarm` stays a leaf at run time
+    "cic_swarm": ("cic_swarm.scenario", "cic_swarm.sim"),
     "cic_swarm.core": ("cic_swarm.core",),
     "cic_swarm.errors": ("cic_swarm.core.errors",),  # re-exports the core's typed errors
     "cic_swarm.runtime.clock": (),  # a leaf: everything else takes the clock

@@ -145,6 +145,7 @@ def summarize(
         "success": complete and bool(np.all(final < s.tolerance_m)),
         "tolerance_m": s.tolerance_m,
         "control": s.herd.control,
+        "evader_models": [e.model for e in s.evaders],
         "final_error_m": final.tolist(),
         "final_error_max_m": float(final.max()),
         "settling_time_s": settling_time(t, err_max, s.tolerance_m),

@@ -692,6 +692,9 @@ def _faults(top: _Reader, n_herders: int, duration: float) -> tuple[FaultSpec, .
         at = ft.number("at_s", nonneg=True)
         if at >= duration and not (ft.failed("at_s") or top.failed("duration_s")):
             ft.report("at_s", f"must be before duration_s={duration}, got {at}")
+        if ft.failed("kind"):  # the keys a fault takes follow from its kind: nothing more to check here
+            ft.used.update(ft.data)
+            continue
         timed = kind in ("partition", "freeze")
         span = ft.number("duration_s", positive=True) if timed else 0.0
         herder = None if kind == "partition" else ft.integer("herder", nonneg=True)

@@ -299,3 +299,24 @@ def test_scenario_text_with_overrides_is_the_overridden_scenario() -> None:
         "paper-cic-5x5-inverse", overrides=o
     )
     assert scenario_text("paper-cic-5x5-inverse") == scenario_text("paper-cic-5x5-inverse", ())
+
+
+def test_overrides_reach_the_network_and_faults_tables() -> None:
+    """Issue 9's `--set network.drop=0.2`: the fault tables are scenario fields like any other."""
+    s = load_scenario(
+        "paper-cic-5x5-inverse",
+        overrides=[
+            "network.drop=0.2",
+            "network.latency_ms=20",
+            'faults=[{kind = "kill", herder = 2, at_s = 5.0}]',
+        ],
+    )
+    assert s.network is not None and s.network.drop == 0.2 and s.network.latency_ms == 20.0
+    assert [(f.kind, f.herder, f.at_s) for f in s.faults] == [("kill", 2, 5.0)]
+    with pytest.raises(ConfigError) as ei:
+        load_scenario(
+            "paper-cic-5x5-inverse",
+            overrides=["network.drop=1.5", 'faults=[{kind = "kil", herder = 2, at_s = 100.0}]'],
+        )
+    assert [f for f, _ in ei.value.problems] == ["network.drop", "faults[0].kind", "faults[0].at_s"]
+    assert "did you mean 'kill'?" in str(ei.value)

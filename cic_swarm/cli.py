@@ -449,8 +449,8 @@ def up(
     """A whole distributed run on this machine: a router, the world and one OS process per herder over Zenoh.
 
     Waits for the roster, starts the run, shows progress, prints the verdict, writes summary.json and
-    timeseries.npz, stops every child. Exit 0 on success, 1 if the herding fails, 2 on bad input or a run
-    that cannot complete. Ctrl-C stops everything.
+    timeseries.npz, stops every child. Exit codes as `cic-swarm --help` lists them; Ctrl-C stops everything
+    and leaves the partial summary.json ("complete": false) of the time reached.
     """
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 

@@ -27,8 +27,14 @@ TIMING = {
 
 
 def short(name: str, duration: float) -> str:
+    """Scenario ``name`` cut to ``duration``, without what refers to the whole run (checkpoints, [bars])."""
     lines = []
+    in_bars = False
     for line in scenario_text(name).splitlines():
+        if line.startswith("["):
+            in_bars = line.strip() == "[bars]"
+        if in_bars:
+            continue
         if line.startswith("duration_s"):
             line = f"duration_s = {duration}"
         if line.startswith("checkpoints_s"):

@@ -749,8 +749,8 @@ def _bars(top: _Reader, duration: float, evaders: list[EvaderSpec]) -> BarsSpec:
         if not refs or min(refs) + TRACKING_SETTLE_S > duration:
             bt.report(
                 "tracking_rms_m",
-                f"needs a moving reference that starts at least {TRACKING_SETTLE_S:g} s before the end"
-                " (the tracking RMS is measured from then)",
+                f"needs a moving reference that starts at least {TRACKING_SETTLE_S:g} s before the end, "
+                f"duration_s={duration} (the tracking RMS is measured from then); no bars: --set 'bars={{}}'",
             )
     at: list[tuple[float, float]] = []
     for r in bt.tables("max_error_at"):

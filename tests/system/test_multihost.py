@@ -11,9 +11,11 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cic_swarm.scenario import load_scenario
@@ -129,3 +131,92 @@ def test_herders_split_over_two_hosts_match_single_host(tmp_path: Path, namespac
     s = load_summary(out)
     assert s["mode"] == "lockstep" and s["comm"]["rejected"] == 0
     assert_same_numbers(run_sim(load_scenario(scenario)).summary, s)
+
+
+def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
+    tmp_path: Path, namespaces: tuple[str, str]
+) -> None:
+    """The veth link between the namespaces goes down for 3 s mid-run (herders 2–4 cut from the router, the
+    world and herders 0–1), then up: the same processes carry on, every herder the world lost is taken back,
+    and the run ends with a verdict."""
+    ns_a, ns_b = namespaces
+    scenario = write_short(tmp_path, "paper-cic-5x5-inverse", 40.0)
+    out = tmp_path / "cut"
+    router = f"tcp/{ADDR_A}:7448"
+    procs: list[subprocess.Popen[bytes]] = []
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    dev_a = next(d for d in _links(ns_a) if d.startswith("cva"))
+
+    def start(ns: str, name: str, args: list[str]) -> subprocess.Popen[bytes]:
+        fh = open(logs / f"{name}.log", "wb")
+        p = subprocess.Popen(["ip", "netns", "exec", ns, *CLI, *args], stdout=fh, stderr=subprocess.STDOUT)
+        fh.close()
+        procs.append(p)
+        return p
+
+    try:
+        start(ns_a, "router", ["router", "--listen", router])
+        world = start(
+            ns_a,
+            "world",
+            ["-v", "world", str(scenario), "--run", "cut", "--connect", router, "--listen", f"tcp/{ADDR_A}:0",
+             "--autostart", "--out", str(out), "--start-timeout", "60"],
+        )  # fmt: skip
+        herders = []
+        for i in range(5):
+            ns, addr = (ns_a, ADDR_A) if i < 2 else (ns_b, ADDR_B)
+            herders.append(
+                start(
+                    ns,
+                    f"herder-{i}",
+                    [
+                        "agent",
+                        "--run",
+                        "cut",
+                        "--id",
+                        str(i),
+                        "--connect",
+                        router,
+                        "--listen",
+                        f"tcp/{addr}:0",
+                        "--join-timeout",
+                        "60",
+                    ],
+                )  # fmt: skip
+            )
+        deadline = time.monotonic() + 90
+        while "starts" not in (logs / "world.log").read_text(errors="replace"):
+            assert time.monotonic() < deadline and world.poll() is None, (logs / "world.log").read_text()
+            time.sleep(0.1)
+        time.sleep(1.5)
+        _ip("-n", ns_a, "link", "set", dev_a, "down")
+        time.sleep(3.0)
+        _ip("-n", ns_a, "link", "set", dev_a, "up")
+        code = world.wait(240)
+        assert code in (0, 1), (logs / "world.log").read_text()
+        assert all(h.poll() in (None, 0) for h in herders), [h.poll() for h in herders]  # no herder died
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+    s = load_summary(out)
+    assert s["complete"] and "success" in s
+    lost = [(e["herder"], e["t"]) for e in s["events"] if e["event"] == "herder_lost"]
+    back = [(e["herder"], e["t"]) for e in s["events"] if e["event"] == "herder_rejoined"]
+    assert lost, "the cut should have cost the world some herders"
+    assert {h for h, _ in lost} <= {2, 3, 4}
+    for h, t in lost:  # every herder lost is back later, without a restart
+        assert any(hb == h and tb >= t for hb, tb in back), (lost, back)
+    assert all(np.isfinite(v) for v in s["final_error_m"])
+
+
+def _links(ns: str) -> list[str]:
+    out = subprocess.run(["ip", "-n", ns, "-o", "link"], capture_output=True, text=True, timeout=10).stdout
+    return [line.split(":")[1].strip().split("@")[0] for line in out.splitlines() if ":" in line]

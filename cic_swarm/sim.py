@@ -199,7 +199,6 @@ def run_sim(
         _timing(summary, clock() - t0)
         raise RunInterrupted(result) from None
     _timing(summary, clock() - t0)
-    summary["sim_protocol"] = protocol
     return RunResult(summary, swarm.world.rec, swarm.world.series())
 
 

@@ -615,6 +615,7 @@ class World:
         if self.erec is not None and est is not None:
             extra.update(self._estimation_summary(est, events, upto))
         s = summarize(self.rec, mode=self.mode, wall_time_s=wall, extra=extra, upto=upto)
+        s["protocol"] = self.mode  # the stepping protocol ("mode" says sim for an in-process run)
         s["events"] = sorted(s["events"] + events, key=lambda e: e["t"])
         return s
 

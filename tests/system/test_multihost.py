@@ -160,9 +160,23 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
         world = start(
             ns_a,
             "world",
-            ["-v", "world", str(scenario), "--run", "cut", "--connect", router, "--listen", f"tcp/{ADDR_A}:0",
-             "--autostart", "--out", str(out), "--start-timeout", "60"],
-        )  # fmt: skip
+            [
+                "-v",
+                "world",
+                str(scenario),
+                "--run",
+                "cut",
+                "--connect",
+                router,
+                "--listen",
+                f"tcp/{ADDR_A}:0",
+                "--autostart",
+                "--out",
+                str(out),
+                "--start-timeout",
+                "60",
+            ],
+        )
         herders = []
         for i in range(5):
             ns, addr = (ns_a, ADDR_A) if i < 2 else (ns_b, ADDR_B)
@@ -183,7 +197,7 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
                         "--join-timeout",
                         "60",
                     ],
-                )  # fmt: skip
+                )
             )
         deadline = time.monotonic() + 90
         while "starts" not in (logs / "world.log").read_text(errors="replace"):

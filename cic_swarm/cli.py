@@ -72,6 +72,23 @@ OutOpt = Annotated[
 SeedOpt = Annotated[
     int | None, typer.Option("--seed", min=0, help="Override the scenario's seed (an integer ≥ 0).")
 ]
+RecordOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--record", help="Record every message (and Foxglove's derived channels) to this MCAP file."
+    ),
+]
+
+
+def _record_file(path: Path) -> Path:
+    """``path`` as a recording to write, checked before the run (exit 2, one line): its folder is created."""
+    if path.is_dir():
+        raise ConfigError(f"--record: {path} is a directory")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--record: cannot create {path.parent}: {e.strerror or e}") from None
+    return path
 
 
 def _named(option: str, check: Callable[[str], Any], value: str) -> Any:
@@ -116,6 +133,7 @@ def sim(
     out: OutOpt = None,
     seed: SeedOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    record: RecordOpt = None,
 ) -> None:
     """Run a scenario in one process (the reference run): progress, a verdict table, summary.json, timeseries.npz."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -125,8 +143,12 @@ def sim(
     from cic_swarm.sim import run_sim
 
     def go() -> int:
+        from cic_swarm.record.recorder import SimRecord
+        from cic_swarm.scenario import scenario_text
+
         sc = load_scenario(scenario, seed=seed)
         out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-sim")
+        rec = None if record is None else SimRecord(_record_file(record), scenario_text(scenario))
         with Progress(
             TextColumn("[bold]{task.description}"),
             BarColumn(),
@@ -138,11 +160,15 @@ def sim(
         ) as prog:
             task = prog.add_task(f"sim {sc.name}", total=sc.steps, t="")
             result = run_sim(
-                sc, progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s")
+                sc,
+                progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s"),
+                record=rec,
             )
         write_outputs(out_dir, result.summary, result.recorder, result.series)
         print_verdict(result.summary, console)
         console.print(f"wrote {out_dir / 'summary.json'} and {out_dir / 'timeseries.npz'}")
+        if rec is not None:
+            console.print(f"recorded {rec.path}")
         return 0 if result.summary["success"] else 1
 
     _guard(go)
@@ -253,6 +279,12 @@ def up(
     zenoh_config: ZenohConfOpt = None,
     roster_timeout: Annotated[float, typer.Option(help="Seconds to wait for every process to join.")] = 60.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    record: RecordOpt = None,
+    view: Annotated[
+        bool,
+        typer.Option("--view", help="Serve the live Foxglove view (ws://127.0.0.1:PORT) beside the run."),
+    ] = False,
+    view_port: Annotated[int, typer.Option(min=1, max=65535, help="Port of --view.")] = 8765,
 ) -> None:
     """A whole distributed run on this machine: a router, the world and one OS process per herder over Zenoh.
 
@@ -283,6 +315,8 @@ def up(
             seed=seed,
             roster_timeout_s=roster_timeout,
             zenoh_config=zenoh_config,
+            record=None if record is None else _record_file(record),
+            view_port=view_port if view else None,
             **run_id,
         )
 
@@ -318,6 +352,8 @@ def up(
         console.print(
             f"wrote {out_dir / 'summary.json'} and {out_dir / 'timeseries.npz'} (process logs in {out_dir / 'logs'})"
         )
+        if record is not None:
+            console.print(f"recorded {record}")
         return 0 if summary["success"] else 1
 
     _guard(go)
@@ -580,6 +616,50 @@ def bench_runtime(
         except ValueError:
             raise ConfigError(f"--herders: expected comma-separated integers, got {herders!r}") from None
         run_runtime_bench(counts, duration, console, repeat)
+        return 0
+
+    _guard(go)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Recordings (MCAP), replay, the live Foxglove view, sweeps
+# ---------------------------------------------------------------------------------------------------------
+@app.command()
+def record(
+    connect: MonitorConnect,
+    run: RunOpt,
+    output: Annotated[Path, typer.Option("--output", "-o", help="The MCAP file to write.")],
+    duration: Annotated[
+        float, typer.Option(min=0.0, help="Stop after this many seconds (0: at the run's end, or Ctrl-C).")
+    ] = 0.0,
+    zenoh_config: ZenohConfOpt = None,
+    no_derived: Annotated[
+        bool, typer.Option("--no-derived", help="Only the wire channels (no Foxglove scene and plots).")
+    ] = False,
+) -> None:
+    """Record run RUN to an MCAP file: every message on cic/@v1/RUN/** as sent, and Foxglove's derived channels."""
+    from cic_swarm.record.recorder import RecordConfig, record_run
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import ZenohBus
+
+    def go() -> int:
+        _graceful_sigterm()
+        cfg = RecordConfig(
+            run=_named("--run", validate_run, run),
+            path=_record_file(output),
+            duration_s=duration,
+            derived=not no_derived,
+        )
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
+            try:
+                stats = record_run(bus, cfg)
+            except KeyboardInterrupt:
+                err_console.print(f"interrupted: {output} closed")
+                return 130
+        console.print(
+            f"recorded {stats.messages} messages to {output}"
+            + (f" ({stats.dropped} dropped: the recorder fell behind)" if stats.dropped else "")
+        )
         return 0
 
     _guard(go)

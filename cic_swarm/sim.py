@@ -20,6 +20,7 @@ from cic_swarm.agent.main import subscribe as agent_subscribe
 from cic_swarm.core.models import Array
 from cic_swarm.errors import RunError
 from cic_swarm.metrics import Recorder
+from cic_swarm.record.recorder import SimRecord, attach_sim_recorder, close_sim_recorder
 from cic_swarm.runtime.clock import Stopwatch, VirtualClock, stopwatch
 from cic_swarm.runtime.endpoint import Endpoint
 from cic_swarm.runtime.loop import DelayModel, VirtualRun
@@ -149,17 +150,22 @@ def run_sim(
     progress: Progress | None = None,
     clock: Stopwatch = stopwatch,
     record_problems: list[Array] | None = None,
+    record: SimRecord | None = None,
 ) -> RunResult:
     """Run a whole scenario in this process; ``progress(k, K)`` is called every 1 % of the run.
 
     ``clock`` measures the wall time; ``record_problems``, when given a list, receives every fusion problem
-    (k, d, d) solved (for tests and benchmarks).
+    (k, d, d) solved (for tests and benchmarks); ``record``: write every message of the run (and the derived
+    channels) to an MCAP file (:mod:`cic_swarm.record`).
     """
     t0 = clock()
     swarm = build_swarm(scenario, stopwatch=clock, progress=progress, record_problems=record_problems)
+    tap = attach_sim_recorder(swarm.network, swarm.clock, SIM_RUN, record) if record else None
     summary = swarm.run()
     summary["mode"] = "sim"
     wall = clock() - t0
     summary["wall_time_s"] = wall
     summary["real_time_factor"] = summary["sim_time_s"] / wall if wall > 0 else None
+    if tap is not None:
+        close_sim_recorder(*tap, swarm.clock, summary)
     return RunResult(summary, swarm.world.rec, swarm.world.series())

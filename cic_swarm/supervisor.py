@@ -90,6 +90,8 @@ class UpConfig:
     count_traffic: bool = False  # benchmarks: subscribe to the whole run and count messages and bytes
     skip_herders: tuple[int, ...] = ()  # testing the roster deadline: herders not to start here
     zenoh_config: Path | None = None  # a Zenoh JSON5 file for every child (their flags override it)
+    record: Path | None = None  # a `record` child writes the run to this MCAP file
+    view_port: int | None = None  # a `view` child serves the live Foxglove WebSocket on this port
     python: str = sys.executable
 
 
@@ -170,6 +172,25 @@ class Supervisor:
                     ) from None
                 clock.sleep_until(clock.now() + 0.1)
 
+    def start_monitors(self) -> set[str]:
+        """The ``record`` and ``view`` children (before the run's processes: they must hear all of it); the
+        liveliness keys that say they are subscribed."""
+        c, keys = self.cfg, set()
+        common = ["--connect", self.router, "--run", c.run, *self._zenoh_file()]
+        if c.record is not None:
+            self._spawn("record", ["record", *common, "--output", str(c.record.resolve())])
+            keys.add(self.keys.monitor_token("record"))
+        if c.view_port is not None:
+            self._spawn("view", ["view", *common, "--port", str(c.view_port)])
+            keys.add(self.keys.monitor_token("view"))
+        return keys
+
+    def wait_monitors(self, timeout_s: float = 10.0) -> None:
+        """After the run: let the recorder close its file by itself (it stops at the run's stop)."""
+        for ch in self.children:
+            if ch.role == "record":
+                self._wait_exit(ch.proc, self.clock.now() + timeout_s)
+
     def _common_args(self) -> list[str]:
         c = self.cfg
         return [
@@ -233,8 +254,10 @@ class Supervisor:
         c = self.cfg
         self.start_router()
         with self.open_bus() as bus:
+            monitors = self.start_monitors()
             self.start_children()
             expected = {self.keys.alive_world} | {self.keys.alive_herder(i) for i in range(c.scenario.N)}
+            expected |= monitors
             clock = self.clock
             deadline = clock.now() + c.roster_timeout_s
             missing = expected
@@ -270,6 +293,7 @@ class Supervisor:
                 bus.publish(self.keys.ctl_start, start.encode(), block=True)
                 self.started = True
                 summary = self._follow(bus, status_sub, stop_sub, progress)
+                self.wait_monitors()
                 if self.traffic_sub is not None:
                     self._count_traffic()
                     summary["traffic"] = dict(self.traffic)

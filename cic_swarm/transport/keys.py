@@ -215,6 +215,13 @@ class Keys:
         """``…/alive/**``: liveliness of every process of the run."""
         return f"{self._root}/alive/**"
 
+    def monitor_token(self, name: str) -> str:
+        """``…/monitor/<name>``: liveliness token of a monitor that must be ready before the run starts (a
+        recorder, a viewer) — outside ``alive/**``, which lists the run's own processes."""
+        if not name or "/" in name or "*" in name or name.startswith("@"):
+            raise ConfigError(f"monitor name must be one plain key chunk, got {name!r}")
+        return f"{self._root}/monitor/{name}"
+
     def roster_keys(self, herders: range | list[int] | tuple[int, ...], *, world: bool = True) -> set[str]:
         """The liveliness keys a complete run must show: the world (if ``world``) and each herder."""
         keys = {self.alive_herder(i) for i in herders}

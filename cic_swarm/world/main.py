@@ -536,8 +536,13 @@ class World:
     def finish(self) -> None:
         """The run is over: the verdict (summary), the final status, the stop, the outputs."""
         summary = self._summary(self.stopwatch() - self._t0)
-        self._status(
-            "done", success=1.0 if summary["success"] else 0.0, final_error_max_m=summary["final_error_max_m"]
+        comm = summary["comm"]
+        self._status(  # the counts only the world knows go on the wire: a recording's report reads them
+            "done",
+            success=1.0 if summary["success"] else 0.0,
+            final_error_max_m=summary["final_error_max_m"],
+            comm_dropped=comm["dropped"],
+            rejected_by_world=comm["rejected_by_world"],
         )
         self.ep.publish(self.keys.ctl_stop, Stop(run=self.cfg.run, reason="done"), block=True)
         if self.cfg.out_dir:
@@ -557,7 +562,7 @@ class World:
             k=self.plant.k,
             t=float(self.plant.t),
             state=state,  # type: ignore[arg-type]
-            detail={"host": self.host, **detail},
+            detail={"host": self.host, "seed": self.sc.seed, **detail},
         )
         self.ep.publish(self.keys.world_status, msg)
 

@@ -406,8 +406,21 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "cic_swarm.metrics": ("cic_swarm.core", "cic_swarm.errors", "cic_swarm.scenario"),
     "cic_swarm.agent": (*_INNER, "cic_swarm.agent"),
     "cic_swarm.world": (*_INNER, "cic_swarm.world"),
-    "cic_swarm.sim": (*_INNER, "cic_swarm.agent", "cic_swarm.world"),  # the in-process reference run
+    "cic_swarm.sim": (
+        *_INNER,
+        "cic_swarm.agent",
+        "cic_swarm.world",
+        "cic_swarm.record.recorder",
+    ),  # reference run
     "cic_swarm.supervisor": (*_INNER, "cic_swarm.world"),
+    # recordings: the recorder and derived channels over the transport; the report drives a World
+    "cic_swarm.record": (
+        *_INNER,
+        "cic_swarm.record",
+        "cic_swarm.world",
+        "cic_swarm.plot",
+        "cic_swarm.monitor",
+    ),
     "cic_swarm.monitor": ("cic_swarm.errors", "cic_swarm.transport", "cic_swarm.runtime.clock"),
     "cic_swarm.plot": ("cic_swarm.errors",),
     "cic_swarm.report": (),

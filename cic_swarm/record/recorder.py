@@ -1,0 +1,220 @@
+"""Recording a run: ``cic-swarm record`` (its own process, subscribed to ``cic/@v1/RUN/**`` like any
+monitor) and the in-process tap of ``cic-swarm sim --record``.
+
+Both hand every sample to one :class:`Tap`, which writes it on the wire channel of its key as it was sent
+(in ``sim``, where messages travel as objects, it encodes them: the same bytes a Zenoh run sends) and feeds
+the decoded message to the :class:`~cic_swarm.record.derive.Deriver` for the derived channels.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, cast
+
+from cic_swarm.errors import ConfigError, DecodeError
+from cic_swarm.record.derive import Deriver
+from cic_swarm.record.mcapio import RecordingWriter, sim_time_s, to_ns
+from cic_swarm.runtime.clock import Clock, WallClock
+from cic_swarm.scenario import Scenario, loads_scenario
+from cic_swarm.transport.bus import Bus, InMemoryNetwork, Subscription
+from cic_swarm.transport.keys import Keys
+from cic_swarm.transport.messages import Message, ScenarioDoc, Start, Stop, WorldStatus, decode
+
+log = logging.getLogger(__name__)
+
+RECORDER_TOKEN = "record"
+"""The monitor name of a recorder (its liveliness token ``cic/@v1/RUN/monitor/record``)."""
+
+
+class Tap:
+    """Writes the samples of one run into a :class:`RecordingWriter`, with the derived channels."""
+
+    def __init__(self, writer: RecordingWriter, run: str, *, derived: bool = True) -> None:
+        self.w = writer
+        self.keys = Keys(run)
+        self.run = run
+        self.derived = derived
+        self.scenario: Scenario | None = None
+        self.deriver: Deriver | None = None
+        self.types: dict[str, str] = {}
+        self.undecodable = 0
+        self.run_ns = 0
+        """The latest simulated time of any message so far (the log time of an in-process run)."""
+
+    def set_scenario(self, toml: str, source: str = "<recorded scenario>") -> None:
+        """The run's scenario (from its ScenarioDoc): the simulated times and the derived channels need it."""
+        if self.scenario is not None:
+            return
+        self.scenario = loads_scenario(toml, source)
+        if self.derived:
+            self.deriver = Deriver(self.scenario)
+
+    def write_scenario(self, doc: ScenarioDoc, log_ns: int | None) -> None:
+        """The scenario document on ``world/scenario`` (the reply a recorder got to its query)."""
+        self.sample(self.keys.world_scenario, doc.encode(), log_ns)
+
+    def sample(self, key: str, payload: bytes | Message, log_ns: int | None) -> Message | None:
+        """Write one sample (bytes, or a message object of an in-process run); the decoded message, or None
+        if it does not decode (it is recorded all the same, as sent).
+
+        ``log_ns``: when it was received; None: on the run's simulated clock (the latest simulated time of
+        any message so far, this one included) — in ``sim``, where a lockstep message takes no time."""
+        msg: Message | None
+        if isinstance(payload, bytes | bytearray | memoryview):
+            data = bytes(payload)
+            try:
+                msg = decode(data, run=self.run)
+            except DecodeError:
+                msg = None
+                self.undecodable += 1
+        else:
+            msg, data = payload, payload.encode()
+        type_name = self.types.setdefault(key, msg.TYPE if msg is not None else "invalid")
+        if isinstance(msg, ScenarioDoc):
+            self.set_scenario(msg.toml)
+        t = None if msg is None else sim_time_s(msg, self.scenario.dt_s if self.scenario else None)
+        if t is not None:
+            self.run_ns = max(self.run_ns, to_ns(t))
+        if log_ns is None:
+            log_ns = self.run_ns
+        self.w.write_wire(key, data, type_name, log_ns, log_ns if t is None else to_ns(t))
+        if msg is not None and self.deriver is not None:
+            for topic, schema, blob in self.deriver.feed(msg):
+                self.w.write_derived(topic, schema, blob, log_ns)
+        return msg
+
+    def finish(self, log_ns: int | None = None) -> None:
+        log_ns = self.run_ns if log_ns is None else log_ns
+        if self.deriver is not None:
+            for topic, schema, blob in self.deriver.finish():
+                self.w.write_derived(topic, schema, blob, log_ns)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The in-process tap (sim --record)
+# ---------------------------------------------------------------------------------------------------------
+class SimTap:
+    """A subscriber of an in-memory network that records every sample of the run, logged on the run's
+    simulated clock (a lockstep message takes no virtual time: the virtual clock stays at 0).
+
+    It is a plain sink: :class:`~cic_swarm.runtime.loop.VirtualRun` hands it each sample when it delivers
+    it, in delivery order, as it hands the processes theirs.
+    """
+
+    def __init__(self, tap: Tap, clock: Clock) -> None:
+        self.tap = tap
+        self.clock = clock
+        self.closed = False
+
+    def put(self, item: tuple[str, Any]) -> None:
+        key, payload = item
+        self.tap.sample(key, payload, None)  # on the run's simulated clock (lockstep takes no virtual time)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@dataclass(frozen=True)
+class SimRecord:
+    """Where ``sim --record`` writes, and the scenario text it records (the ``world/scenario`` reply)."""
+
+    path: Path
+    scenario_toml: str
+
+
+def attach_sim_recorder(
+    network: InMemoryNetwork, clock: Clock, run: str, target: SimRecord
+) -> tuple[Tap, Subscription[Any]]:
+    """Subscribe a recorder to every key of ``run`` on ``network``; close with :func:`close_sim_recorder`."""
+    writer = RecordingWriter(target.path, clock, {"run": run, "source": "sim"})
+    tap = Tap(writer, run)
+    tap.write_scenario(ScenarioDoc(run=run, toml=target.scenario_toml), None)
+    # a plain sink where a channel of a process's inbox would go: the run hands it every sample as delivered
+    sub = network.bus("recorder").subscribe(tap.keys.all, sink=cast(Any, SimTap(tap, clock)))
+    return tap, sub
+
+
+def close_sim_recorder(tap: Tap, sub: Subscription[Any], clock: Clock, summary: dict[str, Any]) -> None:
+    sub.close()
+    tap.finish()
+    tap.w.add_metadata("cic_swarm.sim", {"wall_time_s": repr(summary.get("wall_time_s"))})
+    tap.w.close()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# cic-swarm record
+# ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RecordConfig:
+    run: str
+    path: Path
+    duration_s: float = 0.0
+    """Stop after this long (0: at the run's stop, or Ctrl-C)."""
+    linger_s: float = 0.5
+    """After the run's ``ctl/stop``, how long the last statuses may still come in."""
+    derived: bool = True
+    capacity: int = 1 << 20
+    """Samples the subscription may hold while the recorder is busy (a full one drops the oldest)."""
+
+    def __post_init__(self) -> None:
+        if self.duration_s < 0 or self.linger_s < 0:
+            raise ConfigError("--duration and the linger must be ≥ 0")
+
+
+@dataclass
+class RecordStats:
+    messages: int
+    dropped: int
+    undecodable: int
+    truncated_by_signal: bool = False
+
+
+def _fetch_scenario(bus: Bus, tap: Tap, clock: Clock, timeout_s: float) -> None:
+    raw = bus.get(tap.keys.world_scenario, timeout_s)
+    if raw is None:
+        return
+    try:
+        doc = decode(raw, run=tap.run, expect=ScenarioDoc)
+    except DecodeError as e:
+        log.warning("the world's scenario reply does not decode: %s", e)
+        return
+    tap.write_scenario(doc, to_ns(clock.wall()))
+
+
+def record_run(bus: Bus, cfg: RecordConfig, clock: Clock | None = None) -> RecordStats:
+    """Record run ``cfg.run`` from ``bus`` into ``cfg.path`` until its stop (+ linger), ``duration_s`` or
+    an interrupt; the file is closed (summary and footer written) on every way out, a signal included."""
+    clock = clock if clock is not None else WallClock()
+    keys = Keys(cfg.run)
+    writer = RecordingWriter(
+        cfg.path, clock, {"run": cfg.run, "source": "record", "host": os.uname().nodename}
+    )
+    tap = Tap(writer, cfg.run, derived=cfg.derived)
+    with writer, bus.subscribe(keys.all, capacity=cfg.capacity) as sub:
+        try:
+            with bus.declare_token(keys.monitor_token(RECORDER_TOKEN)):
+                _fetch_scenario(bus, tap, clock, 0.5)
+                _record_loop(bus, sub, tap, cfg, clock)
+        finally:
+            for key, payload in sub.drain():  # what came in before the end
+                tap.sample(key, payload, to_ns(clock.wall()))
+            tap.finish(to_ns(clock.wall()))
+        return RecordStats(writer.messages, sub.dropped, tap.undecodable)
+
+
+def _record_loop(bus: Bus, sub: Subscription[Any], tap: Tap, cfg: RecordConfig, clock: Clock) -> None:
+    end = clock.now() + cfg.duration_s if cfg.duration_s > 0 else float("inf")
+    next_fetch = clock.now()
+    while (now := clock.now()) < end:
+        got = sub.recv(min(0.2, end - now))
+        if got is None:
+            continue
+        msg = tap.sample(got[0], got[1], to_ns(clock.wall()))
+        if tap.scenario is None and isinstance(msg, WorldStatus | Start) and clock.now() >= next_fetch:
+            _fetch_scenario(bus, tap, clock, 1.0)  # the world is up: ask it (samples queue meanwhile)
+            next_fetch = clock.now() + 1.0
+        if isinstance(msg, Stop):
+            end = min(end, clock.now() + cfg.linger_s)

@@ -1,0 +1,85 @@
+"""``sim --record``: the in-process run written to MCAP — every wire message as a Zenoh run sends it, and the
+derived Foxglove channels."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from cic_swarm.cli import app
+from cic_swarm.record.mcapio import read_recording, wire_streams
+from cic_swarm.transport.messages import decode
+from tests.component.test_lockstep_memory import short
+
+runner = CliRunner()
+
+FAMILIES = {
+    "world/tick": "tick",
+    "world/truth": "tick",
+    "world/status": "world_status",
+    "world/scenario": "scenario",
+    "ctl/start": "start",
+    "ctl/stop": "stop",
+    "herder/*/meas": "meas",
+    "herder/*/info": "info",
+    "herder/*/cmd": "cmd",
+    "herder/*/status": "herder_status",
+}
+
+
+def family(key: str) -> str:
+    parts = key.split("/")[3:]
+    if parts[0] == "herder":
+        parts[1] = "*"
+    return "/".join(parts)
+
+
+def sim_record(tmp_path: Path, name: str, duration: float, tag: str = "a") -> Path:
+    scen = tmp_path / f"{name}.toml"
+    scen.write_text(short(name, duration))
+    path = tmp_path / f"{tag}.mcap"
+    r = runner.invoke(app, ["sim", str(scen), "--out", str(tmp_path / tag), "--quiet", "--record", str(path)])
+    assert r.exit_code in (0, 1), r.output
+    assert f"recorded {path}" in r.output.replace("\n", "")
+    return path
+
+
+def test_sim_record_has_a_channel_per_key_and_every_message_decodes(tmp_path: Path) -> None:
+    path = sim_record(tmp_path, "paper-cic-5x5-inverse", 2.0)
+    wire: dict[str, str] = {}
+    derived: dict[str, tuple[str, str]] = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            assert schema is not None
+            if channel.message_encoding == "msgpack":
+                wire[channel.topic] = schema.name
+                assert decode(message.data, run="sim").TYPE == schema.name  # every message decodes
+                assert channel.topic.startswith("cic/@v1/sim/")
+            else:
+                derived[channel.topic] = (schema.name, channel.message_encoding)
+                if channel.message_encoding == "json":
+                    doc = json.loads(message.data)
+                    assert 0.0 <= doc["t"] <= 2.0
+    assert {family(k): v for k, v in wire.items()} == FAMILIES
+    assert len([k for k in wire if k.endswith("/info")]) == 5
+    assert derived == {
+        "/scene": ("foxglove.SceneUpdate", "protobuf"),
+        "/scene/estimates": ("foxglove.SceneUpdate", "protobuf"),
+        "/metrics/error": ("cic_swarm.EvaderError", "json"),
+        "/metrics/estimation": ("cic_swarm.EstimationRMSE", "json"),
+        "/metrics/nees": ("cic_swarm.NEES", "json"),
+    }
+
+
+def test_sim_records_are_reproducible_and_logged_on_simulated_time(tmp_path: Path) -> None:
+    a = read_recording(sim_record(tmp_path, "paper-5x5-inverse", 1.0, "a"))
+    b = read_recording(sim_record(tmp_path, "paper-5x5-inverse", 1.0, "b"))
+    assert wire_streams(a) == wire_streams(b)
+    ticks = [w for w in a.wire if w.key.endswith("world/tick")]
+    assert len(ticks) == 101  # perfect information: a tick every step
+    assert [w.log_ns for w in ticks] == [w.publish_ns for w in ticks] == [round(k * 1e7) for k in range(101)]
+    logs = [w.log_ns for w in a.wire]
+    assert logs == sorted(logs)

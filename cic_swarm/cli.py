@@ -665,6 +665,31 @@ def record(
     _guard(go)
 
 
+@app.command()
+def report(
+    recording: Annotated[
+        Path, typer.Argument(help="An MCAP file written by record, sim --record or up --record.")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Directory for summary.json, timeseries.npz, figures.")
+    ],
+) -> None:
+    """Recompute summary.json, timeseries.npz and the figures of a run from its recording alone."""
+    from cic_swarm.record.report import report_recording
+    from cic_swarm.report import print_verdict
+
+    def go() -> int:
+        out_dir = _writable_dir(out)
+        summary, figures = report_recording(recording, out_dir)
+        print_verdict(summary, console)
+        console.print(
+            f"wrote {out_dir / 'summary.json'}, {out_dir / 'timeseries.npz'} and {len(figures)} figures"
+        )
+        return 0 if summary["success"] else 1
+
+    _guard(go)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Final
@@ -32,7 +32,6 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from cic_swarm.errors import ConfigError
-from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.messages import MESSAGE_TYPES, SCHEMA_VERSION
 from cic_swarm.transport.messages import Message as WireMessage
 
@@ -118,7 +117,7 @@ class RecordingWriter:
     def __init__(
         self,
         path: str | Path,
-        clock: Clock,
+        now: Callable[[], float],
         info: dict[str, str],
         *,
         flush_every_s: float = FLUSH_EVERY_S,
@@ -132,7 +131,8 @@ class RecordingWriter:
         except OSError as e:
             raise ConfigError(f"cannot write the recording {path}: {e.strerror or e}") from None
         self.path = path
-        self.clock = clock
+        self.now = now
+        """The writer's clock, in seconds (flushes are scheduled on it): the recorder's, or a run's simulated time."""
         self._w = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile="", library=LIBRARY)
         self._w.add_metadata(METADATA_NAME, {"version": _version(), **info})
@@ -140,7 +140,7 @@ class RecordingWriter:
         self._channels: dict[str, int] = {}
         self._seq: dict[int, int] = {}
         self._flush_every = flush_every_s
-        self._next_flush = clock.now() + flush_every_s
+        self._next_flush = now() + flush_every_s
         self.messages = 0
         self.closed = False
 
@@ -163,7 +163,7 @@ class RecordingWriter:
         self._seq[cid] = seq + 1
         self._w.add_message(cid, log_ns, data, publish_ns, sequence=seq)
         self.messages += 1
-        now = self.clock.now()
+        now = self.now()
         if now >= self._next_flush:
             self._next_flush = now + self._flush_every
             self._w.flush()  # type: ignore[no-untyped-call]

@@ -16,7 +16,7 @@ from typing import Any, cast
 
 from cic_swarm.errors import ConfigError, DecodeError
 from cic_swarm.record.derive import Deriver
-from cic_swarm.record.mcapio import RecordingWriter, sim_time_s, to_ns
+from cic_swarm.record.mcapio import NS, RecordingWriter, sim_time_s, to_ns
 from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.scenario import Scenario, loads_scenario
 from cic_swarm.transport.bus import Bus, InMemoryNetwork, Subscription
@@ -129,8 +129,9 @@ def attach_sim_recorder(
     network: InMemoryNetwork, clock: Clock, run: str, target: SimRecord
 ) -> tuple[Tap, Subscription[Any]]:
     """Subscribe a recorder to every key of ``run`` on ``network``; close with :func:`close_sim_recorder`."""
-    writer = RecordingWriter(target.path, clock, {"run": run, "source": "sim"})
+    writer = RecordingWriter(target.path, clock.now, {"run": run, "source": "sim"})
     tap = Tap(writer, run)
+    writer.now = lambda: tap.run_ns / NS  # chunks flushed every simulated second
     tap.write_scenario(ScenarioDoc(run=run, toml=target.scenario_toml), None)
     # a plain sink where a channel of a process's inbox would go: the run hands it every sample as delivered
     sub = network.bus("recorder").subscribe(tap.keys.all, sink=cast(Any, SimTap(tap, clock)))
@@ -190,7 +191,7 @@ def record_run(bus: Bus, cfg: RecordConfig, clock: Clock | None = None) -> Recor
     clock = clock if clock is not None else WallClock()
     keys = Keys(cfg.run)
     writer = RecordingWriter(
-        cfg.path, clock, {"run": cfg.run, "source": "record", "host": os.uname().nodename}
+        cfg.path, clock.now, {"run": cfg.run, "source": "record", "host": os.uname().nodename}
     )
     tap = Tap(writer, cfg.run, derived=cfg.derived)
     with writer, bus.subscribe(keys.all, capacity=cfg.capacity) as sub:

@@ -83,3 +83,44 @@ def test_sim_records_are_reproducible_and_logged_on_simulated_time(tmp_path: Pat
     assert [w.log_ns for w in ticks] == [w.publish_ns for w in ticks] == [round(k * 1e7) for k in range(101)]
     logs = [w.log_ns for w in a.wire]
     assert logs == sorted(logs)
+
+
+def test_report_of_a_sim_recording_equals_the_sim_run(tmp_path: Path) -> None:
+    """Every number of summary.json and timeseries.npz, from the recording alone (the wall time aside)."""
+    import numpy as np
+
+    from tests.component.test_lockstep_memory import assert_same_numbers
+
+    path = sim_record(tmp_path, "paper-cic-5x5-inverse", 3.0)
+    r = runner.invoke(app, ["report", str(path), "--out", str(tmp_path / "rep")])
+    assert r.exit_code in (0, 1), r.output
+    live = json.loads((tmp_path / "a" / "summary.json").read_text())
+    rep = json.loads((tmp_path / "rep" / "summary.json").read_text())
+    assert rep["recording"]["truth_checked"] == 31 and not rep["recording"]["truncated"]
+    assert rep["mode"] == "sim" and rep["wall_time_s"] == live["wall_time_s"]
+    assert_same_numbers(live, rep, ignore=frozenset({"recording"}))
+    assert rep["comm"] == live["comm"] and rep["estimation"] == live["estimation"]
+    a, b = np.load(tmp_path / "a" / "timeseries.npz"), np.load(tmp_path / "rep" / "timeseries.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for name in a.files:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert {p.name for p in (tmp_path / "rep").glob("*.png")} == {
+        "trajectories.png",
+        "errors.png",
+        "estimation.png",
+    }
+
+
+def test_report_refuses_what_it_cannot_reproduce(tmp_path: Path) -> None:
+    from cic_swarm.record.mcapio import RecordingWriter
+    from cic_swarm.runtime.clock import VirtualClock
+
+    empty = tmp_path / "empty.mcap"
+    RecordingWriter(empty, VirtualClock().now, {"run": "x"}).close()
+    r = runner.invoke(app, ["report", str(empty), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 2 and "no scenario in the recording" in r.output
+    path = sim_record(tmp_path, "paper-5x5-inverse", 3.0)  # a chunk per simulated second
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    r = runner.invoke(app, ["report", str(cut), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 2 and "ends before the run does" in r.output.replace("\n", " ")

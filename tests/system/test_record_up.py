@@ -13,7 +13,8 @@ from cic_swarm.record.mcapio import read_recording, wire_streams
 from cic_swarm.transport.messages import decode
 from cic_swarm.transport.zenoh_bus import free_port
 from tests.integration.test_record_sim import FAMILIES, family
-from tests.system.conftest import CLI, run_cli, wait_for, write_short
+from tests.component.test_lockstep_memory import assert_same_numbers
+from tests.system.conftest import CLI, load_summary, run_cli, wait_for, write_short
 
 pytestmark = pytest.mark.system
 
@@ -50,6 +51,14 @@ def test_up_record_equals_sim_record_and_every_message_decodes(tmp_path: Path) -
     assert sorted(a) == sorted(b)
     for key in sorted(a):  # the same messages, in the same order per channel, at the same simulated times
         assert a[key] == b[key], key
+    # the report of the recording alone equals the live run's summary on every number but the timings
+    r = run_cli(["report", str(up_file), "--out", str(tmp_path / "rep")])
+    assert r.returncode in (0, 1), r.stdout + r.stderr
+    live, rep = load_summary(tmp_path / "up"), load_summary(tmp_path / "rep")
+    assert rep["mode"] == "lockstep" and rep["recording"]["truth_checked"] == 41
+    assert_same_numbers(live, rep, ignore=frozenset({"recording"}))
+    assert rep["comm"] == live["comm"]
+    assert 0.5 * live["wall_time_s"] < rep["wall_time_s"] < live["wall_time_s"] + 5.0  # the recording's span
 
 
 def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path: Path) -> None:
@@ -94,6 +103,8 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path: Path) -> Non
         assert {"tick", "info", "cmd", "herder_status"} <= types
         for w in got.wire:
             decode(w.payload, run="kill-rec")  # every message up to the last chunk is whole
+        r = run_cli(["report", str(out), "--out", str(tmp_path / "rep")])
+        assert r.returncode == 2 and ("no start" in r.stderr or "no scenario" in r.stderr), r.stderr
     finally:
         for p in (rec, up):
             if p is not None and p.poll() is None:

@@ -22,7 +22,9 @@ def _tick(k: int) -> Tick:
 
 
 def _write(path: Path, n: int, clock: VirtualClock, *, close: bool = True) -> RecordingWriter:
-    w = RecordingWriter(path, clock, {"run": "r", "source": "test"}, flush_every_s=1.0, chunk_bytes=1 << 20)
+    w = RecordingWriter(
+        path, clock.now, {"run": "r", "source": "test"}, flush_every_s=1.0, chunk_bytes=1 << 20
+    )
     for k in range(n):
         clock.advance(0.125)  # a flush (a chunk written) after every 8th message
         w.write_wire("cic/@v1/r/world/tick", _tick(k).encode(), "tick", k * 1000, k * 10)
@@ -81,7 +83,7 @@ def test_not_a_recording_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="no such recording"):
         read_recording(tmp_path / "missing.mcap")
     with pytest.raises(ConfigError, match="is a directory"):
-        RecordingWriter(tmp_path, VirtualClock(), {})
+        RecordingWriter(tmp_path, VirtualClock().now, {})
 
 
 @pytest.mark.parametrize("type_name", sorted(MESSAGE_TYPES))

@@ -12,8 +12,8 @@ from mcap.reader import make_reader
 from cic_swarm.record.mcapio import read_recording, wire_streams
 from cic_swarm.transport.messages import decode
 from cic_swarm.transport.zenoh_bus import free_port
-from tests.integration.test_record_sim import FAMILIES, family
 from tests.component.test_lockstep_memory import assert_same_numbers
+from tests.integration.test_record_sim import FAMILIES, family
 from tests.system.conftest import CLI, load_summary, run_cli, wait_for, write_short
 
 pytestmark = pytest.mark.system

@@ -690,6 +690,41 @@ def report(
     _guard(go)
 
 
+@app.command()
+def replay(
+    recording: Annotated[
+        Path, typer.Argument(help="An MCAP file written by record, sim --record or up --record.")
+    ],
+    connect: Annotated[
+        list[str] | None,
+        typer.Option("--connect", "-c", help="Endpoint of a router or peer (default tcp/127.0.0.1:7447)."),
+    ] = None,
+    speed: Annotated[float, typer.Option(help="Playback speed (2 = twice as fast; > 0).")] = 1.0,
+    run: Annotated[
+        str | None, typer.Option("--run", help="Republish as this run id (default: the recorded one).")
+    ] = None,
+    zenoh_config: ZenohConfOpt = None,
+) -> None:
+    """Republish a recording's wire channels over Zenoh on their recorded clock (monitors see a live run)."""
+    from cic_swarm.record.replay import ReplayConfig
+    from cic_swarm.record.replay import replay as play
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import ZenohBus
+
+    def go() -> int:
+        _graceful_sigterm()
+        cfg = ReplayConfig(
+            recording, speed=speed, run=None if run is None else _named("--run", validate_run, run)
+        )
+        endpoints = connect or ["tcp/127.0.0.1:7447"]
+        with ZenohBus(_bus_config("client", None, endpoints, zenoh_config, False)) as bus:
+            stats = play(bus, cfg)
+        console.print(f"replayed {stats.published} messages in {stats.duration_s:.2f} s")
+        return 0
+
+    _guard(go)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

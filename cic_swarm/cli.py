@@ -691,6 +691,38 @@ def report(
 
 
 @app.command()
+def view(
+    connect: MonitorConnect,
+    run: RunOpt,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="WebSocket port (0: any free one).")] = 8765,
+    host: Annotated[
+        str, typer.Option(help="Address to serve on (0.0.0.0: reachable from other machines).")
+    ] = "127.0.0.1",
+    duration: Annotated[float, typer.Option(min=0.0, help="Stop after this many seconds (0: Ctrl-C).")] = 0.0,
+    zenoh_config: ZenohConfOpt = None,
+) -> None:
+    """Serve the live run RUN to Foxglove (WebSocket): the 3-D scene, each herder's estimate, error/RMSE/NEES plots."""
+    from cic_swarm.record.view import View, ViewConfig, serve_view
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import ZenohBus
+
+    def go() -> int:
+        _graceful_sigterm()
+        cfg = ViewConfig(run=_named("--run", validate_run, run), host=host, port=port, duration_s=duration)
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus, View(cfg) as v:
+            err_console.print(
+                f"view of run {cfg.run}: open {v.url} in Foxglove", soft_wrap=True, highlight=False
+            )
+            try:
+                serve_view(bus, v)
+            except KeyboardInterrupt:
+                pass
+        return 0
+
+    _guard(go)
+
+
+@app.command()
 def replay(
     recording: Annotated[
         Path, typer.Argument(help="An MCAP file written by record, sim --record or up --record.")

@@ -20,6 +20,7 @@ FAMILIES = {
     "world/tick": "tick",
     "world/truth": "tick",
     "world/status": "world_status",
+    "world/roster": "roster",
     "world/scenario": "scenario",
     "ctl/start": "start",
     "ctl/stop": "stop",

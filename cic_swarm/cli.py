@@ -757,6 +757,78 @@ def replay(
     _guard(go)
 
 
+@app.command()
+def sweep(
+    scenario: ScenarioArg,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Directory for runs.parquet, sweep.json, sweep.png.")
+    ],
+    seeds: Annotated[str, typer.Option("--seeds", help="Seeds: 0-99, or 0,3,5-7.")] = "0-99",
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set", help="KEY=V1,V2,… a scenario field by dotted path and its values (repeatable)."
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="Local worker processes (default: one per core).")
+    ] = None,
+    scheduler: Annotated[
+        str | None, typer.Option(help="A dask.distributed scheduler, e.g. tcp://192.0.2.10:8786.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Every --set combination × seed with `sim`, on a local pool or a Dask cluster; resumable (finished runs are kept)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from cic_swarm.sweep import SweepConfig, parse_seeds, parse_set, run_sweep
+
+    def go() -> int:
+        cfg = SweepConfig(
+            scenario, parse_seeds(seeds), parse_set(set_ or []), _writable_dir(out), workers, scheduler
+        )
+        with Progress(
+            TextColumn("[bold]sweep"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            disable=quiet,
+            transient=True,
+        ) as prog:
+            task = prog.add_task("sweep", total=None)
+            result = run_sweep(cfg, progress=lambda n, total: prog.update(task, completed=n, total=total))
+        t = Table(
+            title=f"{Path(scenario).stem}: {len(cfg.seeds)} seeds each ({result.ran} run, {result.skipped} kept)"
+        )
+        for col in (
+            "parameters",
+            "runs",
+            "success \\[Wilson 95 %]",
+            "final max error: median \\[q25, q75]",
+            "RMSE",
+            "ANEES",
+        ):
+            t.add_column(col)
+        for c in result.summary:
+            lo, hi = c["success_rate_wilson95"]
+            e = c["final_error_max_m"]
+            t.add_row(
+                ", ".join(f"{k}={v}" for k, v in c["params"].items()) or "—",
+                f"{c['runs']}" + (f" ({c['errors']} failed)" if c["errors"] else ""),
+                "—" if c["success_rate"] is None else f"{c['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]",
+                "—" if e["median"] is None else f"{e['median']:.3f} [{e['q25']:.3f}, {e['q75']:.3f}] m",
+                "—" if c["rmse_evaders_m_mean"] is None else f"{c['rmse_evaders_m_mean']:.3f} m",
+                "—" if c["anees_mean"] is None else f"{c['anees_mean']:.1f}",
+            )
+        console.print(t)
+        console.print(f"wrote {cfg.out_dir / 'runs.parquet'}, runs.csv, sweep.json and sweep.png")
+        return 0
+
+    _guard(go)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

@@ -10,6 +10,7 @@ named either by its embedded name or by a path.
 
 from __future__ import annotations
 
+import copy
 import difflib
 import math
 import tomllib
@@ -677,3 +678,51 @@ def scenario_text(name_or_path: str | Path) -> str:
     if p.suffix == ".toml" or p.exists():
         return p.read_text(encoding="utf-8")
     return resources.files("cic_swarm.scenarios").joinpath(f"{name_or_path}.toml").read_text("utf-8")
+
+
+def apply_overrides(raw: dict[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """A copy of the scenario table ``raw`` (as parsed from TOML) with each dotted path of ``overrides`` set.
+
+    ``estimation.R`` sets ``R`` in ``[estimation]`` (the table is created if the file has none); a number
+    indexes an array of tables (``evaders.0.theta``) and ``*`` all of its elements (``evaders.*.theta``). The
+    result is validated like the file by :func:`parse_scenario` (an unknown key is an error there).
+
+    Raises
+    ------
+    ConfigError
+        Naming the override, if its path crosses a value that is not a table or an array of tables, or
+        indexes past the array's end.
+    """
+    out = copy.deepcopy(raw)
+    for path, value in overrides.items():
+        parts = path.split(".")
+        if not path or any(not p for p in parts):
+            raise ConfigError(f"override {path!r}: not a dotted path of scenario keys (e.g. estimation.R)")
+        _set_path(out, parts, value, path)
+    return out
+
+
+def _set_path(node: Any, parts: list[str], value: Any, path: str) -> None:
+    head, rest = parts[0], parts[1:]
+    if isinstance(node, list):
+        if head == "*":
+            targets = list(range(len(node)))
+        elif head.isdecimal() and int(head) < len(node):
+            targets = [int(head)]
+        else:
+            raise ConfigError(
+                f"override {path!r}: {head!r} is not an index of an array of {len(node)} tables"
+            )
+        for i in targets:
+            if not rest:
+                node[i] = copy.deepcopy(value)
+            else:
+                _set_path(node[i], rest, value, path)
+        return
+    if not isinstance(node, dict):
+        raise ConfigError(f"override {path!r}: {head!r} is inside a value that is not a table")
+    if not rest:
+        node[head] = copy.deepcopy(value)
+        return
+    child = node.setdefault(head, {})
+    _set_path(child, rest, value, path)

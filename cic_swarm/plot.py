@@ -90,20 +90,63 @@ def plot_run(run_dir: Path) -> list[Path]:
     out.append(p)
 
     if "est_rmse_evaders" in ts.files:
-        fig, ax = plt.subplots(figsize=(7.0, 3.8), constrained_layout=True)
-        te = ts["est_t"]
-        ax.plot(te, ts["est_rmse_evaders"], lw=1.4, label="evaders")
-        ax.plot(te, ts["est_rmse_herders"], lw=1.4, label="herders")
-        if "est_noise_std" in ts.files:
-            ax.axhline(float(ts["est_noise_std"]), color="k", ls="--", lw=0.8, label="sensor noise std √R")
+        out.append(_estimation_figure(run_dir, ts, summary, title))
+    return out
+
+
+def _estimation_figure(run_dir: Path, ts: Any, summary: dict[str, Any], title: str) -> Path:
+    """The paper's estimation figure — every herder's RMSE of its evader estimates against time, with √R —
+    and below it the NEES averaged over herders against the 95 % interval of χ²(d), d = 2M + 2N."""
+    from scipy.special import gammaincinv
+
+    has_nees = "nees" in ts.files and np.isfinite(ts["nees"]).any()
+    fig, axes = plt.subplots(
+        2 if has_nees else 1,
+        1,
+        figsize=(7.0, 6.4 if has_nees else 3.8),
+        constrained_layout=True,
+        squeeze=False,
+    )
+    ax = axes[0, 0]
+    te = ts["est_t"]
+    per = ts["est_rmse_evaders_per_herder"] if "est_rmse_evaders_per_herder" in ts.files else None
+    if per is not None:
+        for i in range(per.shape[1]):
+            ax.plot(te, per[:, i], lw=0.8, alpha=0.7, label=f"herder {i}" if per.shape[1] <= 10 else None)
+    ax.plot(te, ts["est_rmse_evaders"], color="k", lw=1.6, label="evaders, mean over herders")
+    ax.plot(te, ts["est_rmse_herders"], color="0.5", lw=1.2, ls="-.", label="herders, mean over herders")
+    if "est_noise_std" in ts.files:
+        ax.axhline(float(ts["est_noise_std"]), color="k", ls="--", lw=0.8, label="sensor noise std √R")
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("RMSE of the position estimates [m]")
+    ax.set_title(f"Estimation — {title}")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    if has_nees:
+        ax = axes[1, 0]
+        nees, k = ts["nees"], ts["nees_k"]
+        dt = float(te[1] - te[0]) / max(1, int(k[1] - k[0])) if len(k) > 1 else 1.0
+        n = np.isfinite(nees).sum(axis=1)
+        with np.errstate(all="ignore"):
+            mean = np.nanmean(np.where(np.isfinite(nees), nees, np.nan), axis=1)
+        d = int(
+            summary.get("estimation", {}).get("nees_dof") or 2 * (summary["evaders"] + summary["herders"])
+        )
+        ok = n > 0
+        # one herder's NEES is χ²(d) when its filter is consistent: its 95 % interval (the herders' errors are
+        # correlated — they fuse each other's information — so the mean has no narrower band of its own)
+        lo, hi = (2.0 * gammaincinv(d / 2.0, q) for q in (0.025, 0.975))
+        t = k[ok] * dt
+        ax.axhspan(lo, hi, color="tab:green", alpha=0.15, label=f"95 % interval of χ²({d})")
+        ax.plot(t, mean[ok], color="tab:green", lw=1.2, label="NEES, mean over herders")
+        ax.axhline(d, color="k", ls=":", lw=0.8, label="d")
         ax.set_yscale("log")
         ax.set_xlabel("t [s]")
-        ax.set_ylabel("RMSE, averaged over herders [m]")
-        ax.set_title(f"Estimation — {title}")
+        ax.set_ylabel("NEES of ξ")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
-        p = run_dir / "estimation.png"
-        fig.savefig(p, dpi=150)
-        plt.close(fig)
-        out.append(p)
-    return out
+        ax.legend(fontsize=7)
+    p = run_dir / "estimation.png"
+    fig.savefig(p, dpi=150)
+    plt.close(fig)
+    return p

@@ -104,7 +104,9 @@ def test_a_recorder_killed_mid_run_leaves_a_readable_file(tmp_path: Path) -> Non
         for w in got.wire:
             decode(w.payload, run="kill-rec")  # every message up to the last chunk is whole
         r = run_cli(["report", str(out), "--out", str(tmp_path / "rep")])
-        assert r.returncode == 2 and ("no start" in r.stderr or "no scenario" in r.stderr), r.stderr
+        # refused, whichever it heard first: a realtime start, or (joining late) no start or no scenario
+        assert r.returncode == 2, r.stderr
+        assert any(why in r.stderr for why in ("a realtime run steps", "no start", "no scenario")), r.stderr
     finally:
         for p in (rec, up):
             if p is not None and p.poll() is None:

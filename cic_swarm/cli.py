@@ -169,6 +169,23 @@ SeedOpt = Annotated[
     int | None,
     typer.Option("--seed", min=0, help="Override the scenario's seed (an integer ≥ 0; before any --set)."),
 ]
+RecordOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--record", help="Record every message (and Foxglove's derived channels) to this MCAP file."
+    ),
+]
+
+
+def _record_file(path: Path) -> Path:
+    """``path`` as a recording to write, checked before the run (exit 2, one line): its folder is created."""
+    if path.is_dir():
+        raise ConfigError(f"--record: {path} is a directory")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"--record: cannot create {path.parent}: {e.strerror or e}") from None
+    return path
 
 
 def _named(option: str, check: Callable[[str], Any], value: str) -> Any:
@@ -287,6 +304,7 @@ def sim(
             "or realtime (deterministic: network latency is virtual time, computing takes none).",
         ),
     ] = ModeName.lockstep,
+    record: RecordOpt = None,
 ) -> None:
     """Run a scenario in one process (the reference run): progress, a verdict table, summary.json, timeseries.npz."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -295,8 +313,12 @@ def sim(
     from cic_swarm.sim import RunInterrupted, run_sim
 
     def go() -> int:
+        from cic_swarm.record.recorder import SimRecord
+        from cic_swarm.scenario import scenario_text
+
         sc = load_scenario(scenario, seed=seed, overrides=sets or ())
         out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-sim")
+        rec = None if record is None else SimRecord(_record_file(record), scenario_text(scenario, sets or ()))
         try:
             with Progress(
                 TextColumn("[bold]{task.description}"),
@@ -312,6 +334,7 @@ def sim(
                     sc,
                     progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s"),
                     protocol=protocol.value,
+                    record=rec,
                 )
         except RunInterrupted as e:
             if e.result is not None:
@@ -321,6 +344,8 @@ def sim(
         result.write(out_dir)
         print_verdict(result.summary, console)
         console.print(f"wrote {out_dir / 'summary.json'} and {out_dir / 'timeseries.npz'}")
+        if rec is not None:
+            console.print(f"recorded {rec.path}")
         return exit_code(result.summary)
 
     _guard(go)
@@ -457,6 +482,12 @@ def up(
         float, typer.Option(min=0.0, help="How long to wait for every process to join [s].")
     ] = 60.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+    record: RecordOpt = None,
+    view: Annotated[
+        bool,
+        typer.Option("--view", help="Serve the live Foxglove view (ws://127.0.0.1:PORT) beside the run."),
+    ] = False,
+    view_port: Annotated[int, typer.Option(min=1, max=65535, help="Port of --view.")] = 8765,
 ) -> None:
     """A whole distributed run on this machine: a router, the world and one OS process per herder over Zenoh.
 
@@ -489,6 +520,8 @@ def up(
             log_level=logging.getLevelName(logging.getLogger().level).lower(),
             roster_timeout_s=roster_timeout,
             zenoh_config=zenoh_config,
+            record=None if record is None else _record_file(record),
+            view_port=view_port if view else None,
             **run_id,
         )
 
@@ -525,6 +558,8 @@ def up(
         console.print(
             f"wrote {out_dir / 'summary.json'} and {out_dir / 'timeseries.npz'} (process logs in {out_dir / 'logs'})"
         )
+        if record is not None:
+            console.print(f"recorded {record}")
         return exit_code(summary)
 
     _guard(go)
@@ -817,6 +852,214 @@ def bench_runtime(
         except ValueError:
             raise ConfigError(f"--herders: expected comma-separated integers, got {herders!r}") from None
         run_runtime_bench(counts, duration, console, repeat)
+        return 0
+
+    _guard(go)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Recordings (MCAP), replay, the live Foxglove view, sweeps
+# ---------------------------------------------------------------------------------------------------------
+@app.command()
+def record(
+    connect: MonitorConnect,
+    run: RunOpt,
+    output: Annotated[Path, typer.Option("--output", "-o", help="The MCAP file to write.")],
+    duration: Annotated[
+        float, typer.Option(min=0.0, help="Stop after this many seconds (0: at the run's end, or Ctrl-C).")
+    ] = 0.0,
+    zenoh_config: ZenohConfOpt = None,
+    no_derived: Annotated[
+        bool, typer.Option("--no-derived", help="Only the wire channels (no Foxglove scene and plots).")
+    ] = False,
+) -> None:
+    """Record run RUN to an MCAP file: every message on cic/@v1/RUN/** as sent, and Foxglove's derived channels."""
+    from cic_swarm.record.recorder import RecordConfig, record_run
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import ZenohBus
+
+    def go() -> int:
+        _graceful_sigterm()
+        cfg = RecordConfig(
+            run=_named("--run", validate_run, run),
+            path=_record_file(output),
+            duration_s=duration,
+            derived=not no_derived,
+        )
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
+            try:
+                stats = record_run(bus, cfg)
+            except KeyboardInterrupt:
+                err_console.print(f"interrupted: {output} closed")
+                return 130
+        console.print(
+            f"recorded {stats.messages} messages to {output}"
+            + (f" ({stats.dropped} dropped: the recorder fell behind)" if stats.dropped else "")
+        )
+        return 0
+
+    _guard(go)
+
+
+@app.command()
+def report(
+    recording: Annotated[
+        Path, typer.Argument(help="An MCAP file written by record, sim --record or up --record.")
+    ],
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Directory for summary.json, timeseries.npz, figures.")
+    ],
+) -> None:
+    """Recompute summary.json, timeseries.npz and the figures of a run from its recording alone."""
+    from cic_swarm.record.report import report_recording
+    from cic_swarm.report import print_verdict
+
+    def go() -> int:
+        out_dir = _writable_dir(out)
+        summary, figures = report_recording(recording, out_dir)
+        print_verdict(summary, console)
+        console.print(
+            f"wrote {out_dir / 'summary.json'}, {out_dir / 'timeseries.npz'} and {len(figures)} figures"
+        )
+        return 0 if summary["success"] else 1
+
+    _guard(go)
+
+
+@app.command()
+def view(
+    connect: MonitorConnect,
+    run: RunOpt,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="WebSocket port (0: any free one).")] = 8765,
+    host: Annotated[
+        str, typer.Option(help="Address to serve on (0.0.0.0: reachable from other machines).")
+    ] = "127.0.0.1",
+    duration: Annotated[float, typer.Option(min=0.0, help="Stop after this many seconds (0: Ctrl-C).")] = 0.0,
+    zenoh_config: ZenohConfOpt = None,
+) -> None:
+    """Serve the live run RUN to Foxglove (WebSocket): the 3-D scene, each herder's estimate, error/RMSE/NEES plots."""
+    from cic_swarm.record.view import View, ViewConfig, serve_view
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import ZenohBus
+
+    def go() -> int:
+        _graceful_sigterm()
+        cfg = ViewConfig(run=_named("--run", validate_run, run), host=host, port=port, duration_s=duration)
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus, View(cfg) as v:
+            err_console.print(
+                f"view of run {cfg.run}: open {v.url} in Foxglove", soft_wrap=True, highlight=False
+            )
+            try:
+                serve_view(bus, v)
+            except KeyboardInterrupt:
+                pass
+        return 0
+
+    _guard(go)
+
+
+@app.command()
+def replay(
+    recording: Annotated[
+        Path, typer.Argument(help="An MCAP file written by record, sim --record or up --record.")
+    ],
+    connect: Annotated[
+        list[str] | None,
+        typer.Option("--connect", "-c", help="Endpoint of a router or peer (default tcp/127.0.0.1:7447)."),
+    ] = None,
+    speed: Annotated[float, typer.Option(help="Playback speed (2 = twice as fast; > 0).")] = 1.0,
+    run: Annotated[
+        str | None, typer.Option("--run", help="Republish as this run id (default: the recorded one).")
+    ] = None,
+    zenoh_config: ZenohConfOpt = None,
+) -> None:
+    """Republish a recording's wire channels over Zenoh on their recorded clock (monitors see a live run)."""
+    from cic_swarm.record.replay import ReplayConfig
+    from cic_swarm.record.replay import replay as play
+    from cic_swarm.transport.keys import validate_run
+    from cic_swarm.transport.zenoh_bus import ZenohBus
+
+    def go() -> int:
+        _graceful_sigterm()
+        cfg = ReplayConfig(
+            recording, speed=speed, run=None if run is None else _named("--run", validate_run, run)
+        )
+        endpoints = connect or ["tcp/127.0.0.1:7447"]
+        with ZenohBus(_bus_config("client", None, endpoints, zenoh_config, False)) as bus:
+            stats = play(bus, cfg)
+        console.print(f"replayed {stats.published} messages in {stats.duration_s:.2f} s")
+        return 0
+
+    _guard(go)
+
+
+@app.command()
+def sweep(
+    scenario: ScenarioArg,
+    out: Annotated[
+        Path, typer.Option("--out", "-o", help="Directory for runs.parquet, sweep.json, sweep.png.")
+    ],
+    seeds: Annotated[str, typer.Option("--seeds", help="Seeds: 0-99, or 0,3,5-7.")] = "0-99",
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set", help="KEY=V1,V2,… a scenario field by dotted path and its values (repeatable)."
+        ),
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option(min=1, help="Local worker processes (default: one per core).")
+    ] = None,
+    scheduler: Annotated[
+        str | None, typer.Option(help="A dask.distributed scheduler, e.g. tcp://192.0.2.10:8786.")
+    ] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+) -> None:
+    """Every --set combination × seed with `sim`, on a local pool or a Dask cluster; resumable (finished runs are kept)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from cic_swarm.sweep import SweepConfig, parse_seeds, parse_set, run_sweep
+
+    def go() -> int:
+        cfg = SweepConfig(
+            scenario, parse_seeds(seeds), parse_set(set_ or []), _writable_dir(out), workers, scheduler
+        )
+        with Progress(
+            TextColumn("[bold]sweep"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            console=err_console,
+            disable=quiet,
+            transient=True,
+        ) as prog:
+            task = prog.add_task("sweep", total=None)
+            result = run_sweep(cfg, progress=lambda n, total: prog.update(task, completed=n, total=total))
+        t = Table(
+            title=f"{Path(scenario).stem}: {len(cfg.seeds)} seeds each ({result.ran} run, {result.skipped} kept)"
+        )
+        for col in (
+            "parameters",
+            "runs",
+            "success \\[Wilson 95 %]",
+            "final max error: median \\[q25, q75]",
+            "RMSE",
+            "ANEES",
+        ):
+            t.add_column(col)
+        for c in result.summary:
+            lo, hi = c["success_rate_wilson95"]
+            e = c["final_error_max_m"]
+            t.add_row(
+                ", ".join(f"{k}={v}" for k, v in c["params"].items()) or "—",
+                f"{c['runs']}" + (f" ({c['errors']} failed)" if c["errors"] else ""),
+                "—" if c["success_rate"] is None else f"{c['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]",
+                "—" if e["median"] is None else f"{e['median']:.3f} [{e['q25']:.3f}, {e['q75']:.3f}] m",
+                "—" if c["rmse_evaders_m_mean"] is None else f"{c['rmse_evaders_m_mean']:.3f} m",
+                "—" if c["anees_mean"] is None else f"{c['anees_mean']:.1f}",
+            )
+        console.print(t)
+        console.print(f"wrote {cfg.out_dir / 'runs.parquet'}, runs.csv, sweep.json and sweep.png")
         return 0
 
     _guard(go)

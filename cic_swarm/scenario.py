@@ -787,6 +787,20 @@ _SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_-]*)((?:\[\d+\])*)$")
 _BARE_WORD = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
 
 
+def parse_key(key: str, text: str | None = None) -> tuple[str | int, ...]:
+    """A dotted key path whose parts may index arrays of tables (``estimation.R``, ``evaders[2].theta``)."""
+    path: list[str | int] = []
+    for part in key.split("."):
+        m = _SEGMENT.match(part.strip())
+        if m is None:
+            raise ConfigError(
+                f"--set {text or key}: {key!r} is not a dotted key path (e.g. estimation.R, evaders[2].theta)"
+            )
+        path.append(m.group(1))
+        path.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
+    return tuple(path)
+
+
 def parse_override(text: str) -> tuple[tuple[str | int, ...], Any]:
     """``KEY=VALUE`` → (path, value): KEY a dotted path whose parts may index arrays of tables
     (``estimation.R``, ``evaders[2].theta``), VALUE a TOML value (``0.05``, ``true``, ``[1.0, 2.0]``,
@@ -795,15 +809,7 @@ def parse_override(text: str) -> tuple[tuple[str | int, ...], Any]:
     key, value = key.strip(), value.strip()
     if not sep or not key:
         raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. estimation.R=0.05")
-    path: list[str | int] = []
-    for part in key.split("."):
-        m = _SEGMENT.match(part.strip())
-        if m is None:
-            raise ConfigError(
-                f"--set {text}: {key!r} is not a dotted key path (e.g. estimation.R, evaders[2].theta)"
-            )
-        path.append(m.group(1))
-        path.extend(int(i) for i in re.findall(r"\[(\d+)\]", m.group(2)))
+    path = parse_key(key, text)
     try:
         parsed = tomllib.loads(f"v = {value}")["v"]
     except tomllib.TOMLDecodeError:
@@ -830,9 +836,23 @@ def apply_overrides(
     adds the table); the result is validated as a file is, by :func:`parse_scenario`, so an unknown key or a
     wrong value is reported by its field. A path through a value that is not a table, or an index past the
     end of an array of tables, is a ConfigError naming the override."""
+    parsed = [(text, *parse_override(text)) for text in overrides]
+    return _set_paths(data, parsed, source)
+
+
+def set_values(
+    data: Mapping[str, Any], values: Mapping[str, Any], source: str = "<scenario>"
+) -> dict[str, Any]:
+    """:func:`apply_overrides` for values already parsed (``{"estimation.R": 0.05}``; the keys as ``--set``
+    takes them) — what ``cic-swarm sweep`` applies per run."""
+    return _set_paths(data, [(f"{k}={v!r}", parse_key(k), v) for k, v in values.items()], source)
+
+
+def _set_paths(
+    data: Mapping[str, Any], items: Sequence[tuple[str, tuple[str | int, ...], Any]], source: str
+) -> dict[str, Any]:
     out: dict[str, Any] = copy.deepcopy(dict(data))
-    for text in overrides:
-        path, value = parse_override(text)
+    for text, path, value in items:
         node: Any = out
         for i, part in enumerate(path[:-1]):
             where = _dotted(path[: i + 1])

@@ -21,6 +21,7 @@ from cic_swarm.agent.main import subscribe as agent_subscribe
 from cic_swarm.core.models import Array
 from cic_swarm.errors import RunError
 from cic_swarm.metrics import Recorder, timeseries, write_outputs
+from cic_swarm.record.recorder import SimRecord, attach_sim_recorder, close_sim_recorder
 from cic_swarm.runtime.clock import Stopwatch, VirtualClock, stopwatch
 from cic_swarm.runtime.endpoint import Endpoint
 from cic_swarm.runtime.loop import DelayModel, VirtualRun
@@ -173,6 +174,7 @@ def run_sim(
     clock: Stopwatch = stopwatch,
     record_problems: list[Array] | None = None,
     protocol: str = "lockstep",
+    record: SimRecord | None = None,
 ) -> RunResult:
     """Run a whole scenario in this process; ``progress(k, K)`` is called every 1 % of the run. Ctrl-C
     raises :class:`RunInterrupted` (a KeyboardInterrupt) that holds the partial result.
@@ -181,17 +183,21 @@ def run_sim(
     (k, d, d) solved (for tests and benchmarks). ``protocol``: the stepping mode the world and the agents
     follow on the virtual clock — ``lockstep`` (the reference, = ``up --mode lockstep``) or ``realtime`` (the
     realtime protocol, deterministically: the network's latency from ``[network]`` is virtual time too; the
-    herders' computing takes none).
+    herders' computing takes none). ``record``: write every message of the run (and the derived channels) to
+    an MCAP file (:mod:`cic_swarm.record`).
     """
     t0 = clock()
     swarm = build_swarm(
         scenario, mode=protocol, stopwatch=clock, progress=progress, record_problems=record_problems
     )
+    tap = attach_sim_recorder(swarm.network, swarm.clock, SIM_RUN, record) if record else None
     upto: int | None = None
     try:
         summary = swarm.run()
     except KeyboardInterrupt:
         partial = swarm.world.write_partial()
+        if tap is not None:
+            close_sim_recorder(*tap, swarm.clock, partial or {})
         if partial is None:
             raise RunInterrupted(None) from None
         summary, upto = partial, swarm.world.rec.last_k
@@ -199,6 +205,8 @@ def run_sim(
         _timing(summary, clock() - t0)
         raise RunInterrupted(result) from None
     _timing(summary, clock() - t0)
+    if tap is not None:
+        close_sim_recorder(*tap, swarm.clock, summary)
     return RunResult(summary, swarm.world.rec, swarm.world.series())
 
 

@@ -866,7 +866,7 @@ def record(
     run: RunOpt,
     output: Annotated[Path, typer.Option("--output", "-o", help="The MCAP file to write.")],
     duration: Annotated[
-        float, typer.Option(min=0.0, help="Stop after this many seconds (0: at the run's end, or Ctrl-C).")
+        float, typer.Option(min=0.0, help="How long to record [s] (0: to the run's end, or Ctrl-C).")
     ] = 0.0,
     zenoh_config: ZenohConfOpt = None,
     no_derived: Annotated[
@@ -934,7 +934,7 @@ def view(
     host: Annotated[
         str, typer.Option(help="Address to serve on (0.0.0.0: reachable from other machines).")
     ] = "127.0.0.1",
-    duration: Annotated[float, typer.Option(min=0.0, help="Stop after this many seconds (0: Ctrl-C).")] = 0.0,
+    duration: Annotated[float, typer.Option(min=0.0, help="How long to serve [s] (0: until Ctrl-C).")] = 0.0,
     zenoh_config: ZenohConfOpt = None,
 ) -> None:
     """Serve the live run RUN to Foxglove (WebSocket): the 3-D scene, each herder's estimate, error/RMSE/NEES plots."""
@@ -967,7 +967,9 @@ def replay(
         list[str] | None,
         typer.Option("--connect", "-c", help="Endpoint of a router or peer (default tcp/127.0.0.1:7447)."),
     ] = None,
-    speed: Annotated[float, typer.Option(help="Playback speed (2 = twice as fast; > 0).")] = 1.0,
+    speed: Annotated[
+        float, typer.Option(help="Playback speed [×] of the recorded clock (2 = twice as fast; > 0).")
+    ] = 1.0,
     run: Annotated[
         str | None, typer.Option("--run", help="Republish as this run id (default: the recorded one).")
     ] = None,

@@ -16,6 +16,7 @@ from cic_swarm.world.main import WorldConfig, run_world
 
 TIMING = {
     "mode",
+    "protocol",
     "wall_time_s",
     "real_time_factor",
     "runtime",

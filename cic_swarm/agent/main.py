@@ -33,6 +33,7 @@ from cic_swarm.core.faults import LinkFaults
 from cic_swarm.core.kalman import InfoPair
 from cic_swarm.core.models import Array
 from cic_swarm.errors import DecodeError, RunError
+from cic_swarm.runtime.authority import AgentGuard
 from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.runtime.endpoint import Endpoint, Event, Lost
 from cic_swarm.runtime.loop import serve
@@ -40,6 +41,7 @@ from cic_swarm.runtime.modes import AgentPolicy, Timing, get_mode
 from cic_swarm.scenario import Scenario, loads_scenario
 from cic_swarm.transport.bus import Bus, LivelinessEvent
 from cic_swarm.transport.messages import (
+    INFO_CAPACITY,
     Command,
     HerderStatus,
     Info,
@@ -138,6 +140,7 @@ class Agent:
         self._closed: PendingRound | None = None  # the round finish_round took last
         self._deadline = self.clock.now() + config.join_timeout_s
         self._last_tick = self.clock.now()
+        endpoint.add_check(AgentGuard(self))  # ticks, stops, pairs the world or a neighbour cannot have sent
 
     # -- the reactor ------------------------------------------------------------------------------------
     @property
@@ -501,7 +504,7 @@ def subscribe(endpoint: Endpoint, i: int) -> None:
     endpoint.subscribe(k.world_tick, Tick, tag="tick")
     endpoint.subscribe(k.world_roster, Roster, tag="roster")
     endpoint.subscribe(k.herder_meas(i), Measurement, tag="meas")
-    endpoint.subscribe(k.herders("info"), Info, capacity=65536, tag="info")
+    endpoint.subscribe(k.herders("info"), Info, capacity=INFO_CAPACITY, tag="info")
     endpoint.subscribe(k.ctl_all, Start, Stop, tag="ctl")
     endpoint.subscribe_liveliness(k.alive_all, history=True)
 

@@ -27,7 +27,7 @@ class ConfigError(CicError, ValueError):
         return type(self), (str(self), self.problems)
 
 
-RejectReason = Literal["payload", "version", "type", "run", "field", "limits", "identity"]
+RejectReason = Literal["payload", "version", "type", "run", "field", "limits", "identity", "implausible"]
 """Why a wire message was rejected: the :attr:`DecodeError.reason` slugs (meanings in :data:`REASON_MEANINGS`)."""
 
 REASON_MEANINGS: Final[Mapping[RejectReason, str]] = {
@@ -38,6 +38,9 @@ REASON_MEANINGS: Final[Mapping[RejectReason, str]] = {
     "field": "a field is missing, unknown, ill-typed, of a bad shape, non-finite, out of range or inconsistent",
     "limits": "the message does not fit the scenario (sizes, herder ids, entity indices)",
     "identity": "the herder id in the key and in the message differ (one herder speaking for another)",
+    "implausible": "well-formed and on the right key, but impossible in the run's state: a tick far ahead of "
+    "the step the world can have reached, a 'done' stop before the end, a second pair or measurement "
+    "for one round",
 }
 REJECT_REASONS: Final[tuple[RejectReason, ...]] = get_args(RejectReason)
 """Every rejection reason, in a fixed order (e.g. to count rejections by reason)."""

@@ -2,10 +2,12 @@
 
 Every subscription of a process delivers into one :class:`~cic_swarm.transport.bus.EventInbox` (the network
 callbacks only enqueue); :meth:`Endpoint.next` pops the oldest sample, decodes and validates it against the
-message type its key carries and the scenario's limits — and a herder's message against the herder id of its
-key (a pair, command, measurement or status of herder j on herder i's key is rejected: ``identity``) —, and
-returns it as an event — or counts it by reason,
-logs it once per key, and goes on waiting. Nothing that failed validation ever reaches a process.
+message type its key carries and the scenario's limits, then against the authority of its key
+(:func:`~cic_swarm.runtime.authority.check_key`: the key family's one message type, the key's run, the key's
+herder id — a pair, command, measurement or status of herder j on herder i's key is rejected as
+``identity``) and the process's plausibility checks (:meth:`Endpoint.add_check`), and returns it as an event —
+or counts it by reason, logs it once per key, and goes on waiting. Nothing that failed validation ever
+reaches a process.
 
 Events are ``(key, message)`` pairs for samples and :class:`~cic_swarm.transport.bus.LivelinessEvent` for
 roster changes; processes dispatch them by type.
@@ -30,6 +32,7 @@ from typing import Any, Self, TypeAlias
 
 from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
+from cic_swarm.runtime.authority import Plausibility, check_key
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
@@ -39,7 +42,7 @@ from cic_swarm.transport.bus import (
     LivelinessEvent,
     Subscription,
 )
-from cic_swarm.transport.keys import Keys
+from cic_swarm.transport.keys import Family, Keys
 from cic_swarm.transport.messages import Command, Info, Limits, Measurement, Message, decode
 
 __all__ = ["Endpoint", "Event", "Lost"]
@@ -99,7 +102,8 @@ class Endpoint:
         self._routes: dict[Channel[Any], _Route] = {}
         self._subs: list[Subscription[Any]] = []
         self._ignored: set[str] = set()
-        self._key_ids: dict[str, int | None] = {}
+        self._families: dict[str, tuple[Family, int | None] | None] = {}
+        self._checks: list[Plausibility] = []
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
@@ -186,31 +190,32 @@ class Endpoint:
         """The event of one sample of ``channel`` — decoded and checked — or None (rejected, ignored)."""
         route = self._routes[channel]
         if route.liveliness:
-            return item if isinstance(item, LivelinessEvent) else None
+            if not isinstance(item, LivelinessEvent):
+                return None
+            for check in self._checks:
+                check(item.key, item)
+            return item
         key, payload = item
         if key in self._ignored:
             return None
-        if not isinstance(payload, bytes):  # an in-process run hands message objects over, already valid
-            if isinstance(payload, route.expect):
-                return (key, payload) if self.faults is None else self._through_faults(key, payload)
-            self._reject(key, DecodeError(f"unexpected {type(payload).__name__} on {key}", reason="type"))
-            return None
-        try:
-            msg = decode(payload, run=self.run, limits=self.limits)
-        except DecodeError as exc:
-            self._reject(key, exc)
-            return None
-        herder = getattr(msg, "herder", None)
-        if herder is not None and self._key_herder(key) not in (None, herder):
-            self._reject(
-                key, DecodeError(f"a {msg.TYPE!r} of herder {herder} on the key {key}", reason="identity")
-            )
-            return None
-        if not isinstance(msg, route.expect):
+        if isinstance(payload, bytes):
+            try:
+                msg = decode(payload, run=self.run, limits=self.limits)
+            except DecodeError as exc:
+                self._reject(key, exc)
+                return None
+        else:  # an in-process run hands message objects over, already valid
+            msg = payload
+        error = check_key(self._family(key), key, msg)
+        if error is None and not isinstance(msg, route.expect):
             names = ", ".join(t.TYPE for t in route.expect)
-            self._reject(
-                key, DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
-            )
+            error = DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
+        for check in self._checks:
+            if error is not None:
+                break
+            error = check(key, msg)
+        if error is not None:
+            self._reject(key, error)
             return None
         return (key, msg) if self.faults is None else self._through_faults(key, msg)
 
@@ -237,18 +242,24 @@ class Endpoint:
             heapq.heappush(self._held, (due, next(self._seq), (key, msg)))
         return None
 
-    def _key_herder(self, key: str) -> int | None:
-        """The herder id of a ``…/herder/<i>/…`` key (remembered per key), or None for any other key."""
+    def add_check(self, check: Plausibility) -> None:
+        """Run ``check`` on every event this endpoint accepts, after the authority rules (a rejection is
+        counted by its reason like any other)."""
+        self._checks.append(check)
+
+    def _family(self, key: str) -> tuple[Family, int | None] | None:
+        """The key family of ``key`` and its herder id (remembered per key)."""
         try:
-            return self._key_ids[key]
+            return self._families[key]
         except KeyError:
-            try:
-                i: int | None = self.keys.parse_herder_key(key)[1]
-            except DecodeError:
-                i = None
-            if len(self._key_ids) < 4096:
-                self._key_ids[key] = i
-            return i
+            family = self.keys.family(key)
+            if len(self._families) < 4096:
+                self._families[key] = family
+            return family
+
+    def reject(self, key: str, exc: DecodeError) -> None:
+        """Count (and log once per key) a message rejected after the endpoint delivered it."""
+        self._reject(key, exc)
 
     def _reject(self, key: str, exc: DecodeError) -> None:
         self.rejected[exc.reason] += 1

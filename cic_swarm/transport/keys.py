@@ -24,7 +24,7 @@ Keys of a run ``R`` (``i`` is a herder index)::
 from __future__ import annotations
 
 import re
-from typing import Final, Literal, get_args
+from typing import Final, Literal, cast, get_args
 
 from cic_swarm.errors import ConfigError, DecodeError
 
@@ -36,6 +36,37 @@ MAX_HERDERS: Final = 100_000
 
 HerderKind = Literal["meas", "info", "cmd", "status"]
 HERDER_KINDS: Final[tuple[HerderKind, ...]] = get_args(HerderKind)
+
+Family = Literal[
+    "world/tick",
+    "world/truth",
+    "world/status",
+    "world/scenario",
+    "herder/meas",
+    "herder/info",
+    "herder/cmd",
+    "herder/status",
+    "ctl/start",
+    "ctl/stop",
+]
+"""A key family: the key of a run without its herder index (who publishes it is :data:`PUBLISHERS`)."""
+FAMILIES: Final[tuple[Family, ...]] = get_args(Family)
+
+Role = Literal["world", "herder", "operator"]
+PUBLISHERS: Final[dict[Family, tuple[Role, ...]]] = {
+    "world/tick": ("world",),
+    "world/truth": ("world",),
+    "world/status": ("world",),
+    "world/scenario": ("world",),  # the queryable's replies
+    "herder/meas": ("world",),
+    "herder/info": ("herder",),  # herder i on its own key only
+    "herder/cmd": ("herder",),
+    "herder/status": ("herder",),
+    "ctl/start": ("operator", "world"),  # the CLI, or the world's --autostart
+    "ctl/stop": ("operator", "world"),  # the CLI, or the world's own stop at the end ("done")
+}
+"""Who may publish each key family (runtime.md §5a): the code checks a message against its key's family,
+and the access control of a secure run (:mod:`cic_swarm.security`) is generated from this table."""
 
 _RUN_RE: Final = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
@@ -95,6 +126,14 @@ class Keys:
         self._run = validate_run(run)
         self._root = f"{PREFIX}/{run}"
 
+    @classmethod
+    def every_run(cls) -> Keys:
+        """Key *patterns* over every run (``cic/@v1/*/…``): for access-control rules that hold for any run
+        id. Its builders give wildcard expressions; its parsers match nothing."""
+        keys = object.__new__(cls)
+        keys._run, keys._root = "*", f"{PREFIX}/*"
+        return keys
+
     def __repr__(self) -> str:
         return f"Keys({self._run!r})"
 
@@ -145,7 +184,16 @@ class Keys:
         """``…/world/scenario``: the queryable that answers the scenario TOML."""
         return f"{self._root}/world/scenario"
 
+    @property
+    def world_all(self) -> str:
+        """``…/world/**``: every key the world publishes under ``world/``."""
+        return f"{self._root}/world/**"
+
     # -- herders -----------------------------------------------------------------------------------------
+    def herder_own(self, i: int) -> str:
+        """``…/herder/<i>/**``: every key of herder i (what it alone may publish, but ``meas``)."""
+        return f"{self._root}/herder/{_check_herder(i)}/**"
+
     def herder(self, kind: HerderKind, i: int) -> str:
         """``…/herder/<i>/<kind>`` for one herder."""
         if kind not in HERDER_KINDS:
@@ -264,6 +312,25 @@ class Keys:
         if kind not in HERDER_KINDS:
             raise DecodeError(f"key {key!r} has unknown herder kind {kind!r}; expected one of {HERDER_KINDS}")
         return kind, self._parse_index(parts[1], key)
+
+    def family(self, key: str) -> tuple[Family, int | None] | None:
+        """The family of a data key of this run and its herder index (None for the world's and the control
+        keys); ``None`` for any other key (another run's, a liveliness key, garbage).
+
+        >>> Keys("demo").family("cic/@v1/demo/herder/3/cmd")
+        ('herder/cmd', 3)
+        """
+        head = self._root + "/"
+        if not isinstance(key, str) or not key.startswith(head):
+            return None
+        parts = key[len(head) :].split("/")
+        if len(parts) == 2 and f"{parts[0]}/{parts[1]}" in FAMILIES and parts[0] != "herder":
+            return cast(Family, f"{parts[0]}/{parts[1]}"), None
+        try:
+            kind, i = self.parse_herder_key(key)
+        except DecodeError:
+            return None
+        return cast(Family, f"herder/{kind}"), i
 
     def parse_alive_key(self, key: str) -> int | None:
         """Parse a liveliness key: ``None`` for the world, ``i`` for herder ``i``, else DecodeError."""

@@ -38,6 +38,7 @@ from cic_swarm.errors import ConfigError, DecodeError
 from cic_swarm.transport.keys import validate_run
 
 __all__ = [
+    "INFO_CAPACITY",
     "MAX_PAYLOAD_BYTES",
     "MESSAGE_TYPES",
     "REJECT_REASONS",
@@ -63,6 +64,9 @@ __all__ = [
 SCHEMA_VERSION: Final = 1
 MAX_PAYLOAD_BYTES: Final = 4 * 1024 * 1024
 """Larger payloads are rejected before parsing (the largest real message, Info at d = 110, is ~100 kB)."""
+INFO_CAPACITY: Final = 1024
+"""Information pairs a process holds undelivered (the oldest is dropped beyond): 10 rounds of 100 herders, at
+most 1024 × :data:`MAX_PAYLOAD_BYTES` in memory under a flood (the transport refuses larger messages)."""
 MAX_ENTITIES: Final = 10_000
 """Bound on herder ids (and twice it on entity indices) when no :class:`Limits` are given."""
 MAX_DIM: Final = 4 * MAX_ENTITIES

@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +39,7 @@ from cic_swarm.metrics import (
     summarize,
     write_outputs,
 )
+from cic_swarm.runtime.authority import WorldGuard
 from cic_swarm.runtime.clock import Clock, Stopwatch, WallClock, stopwatch
 from cic_swarm.runtime.endpoint import Endpoint, Event, Lost
 from cic_swarm.runtime.loop import serve
@@ -45,6 +47,7 @@ from cic_swarm.runtime.modes import Timing, WorldPolicy, get_mode
 from cic_swarm.scenario import EstimationSpec, Scenario, loads_scenario
 from cic_swarm.transport.bus import Bus, LivelinessEvent
 from cic_swarm.transport.messages import (
+    INFO_CAPACITY,
     Command,
     HerderStatus,
     Info,
@@ -174,6 +177,9 @@ class World:
         self._truth_every = max(1, round(TRUTH_EVERY_S / self.dt))
         self._truth_key = self.keys.world_truth
         self._tick_now: Tick | None = None
+        # a 'done' stop it did not send, commands for steps no plan reaches (plus 1 s of its own lateness)
+        reach = 2 * max(self.plant.round_every, 1) + 2 + math.ceil(1.0 / self.dt)
+        endpoint.add_check(WorldGuard(self, reach))
 
     # -- the reactor ------------------------------------------------------------------------------------
     @property
@@ -597,6 +603,7 @@ class World:
                 "dropped": self.ep.dropped("cmd", "status"),
                 "rejected": self.ep.rejected_total + herders_rejected,
                 "rejected_by_world": self.ep.rejected_total,
+                "rejected_reasons": dict(sorted(self.ep.rejected.items())),
                 "rejected_by_herders": dict(sorted(self.agent_rejected.items())),
             },
             "runtime": {
@@ -696,7 +703,7 @@ def subscribe(endpoint: Endpoint) -> None:
     k = endpoint.keys
     endpoint.subscribe(k.herders("cmd"), Command, tag="cmd")
     endpoint.subscribe(k.herders("status"), HerderStatus, tag="status")
-    endpoint.subscribe(k.herders("info"), Info, capacity=65536, tag="info")
+    endpoint.subscribe(k.herders("info"), Info, capacity=INFO_CAPACITY, tag="info")
     endpoint.subscribe(k.ctl_all, Start, Stop, tag="ctl")
     endpoint.subscribe_liveliness(k.alive_herders, history=True)
 

@@ -23,6 +23,7 @@ TIMING = {
     "fusion.solve_ms_p99",
     "comm.rejected_by_world",
     "comm.rejected_by_herders",
+    "comm.rejected_reasons",
 }
 
 

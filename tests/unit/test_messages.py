@@ -619,8 +619,18 @@ def test_malformed_raises_decode_error(payload: bytes, match: str, reason: str) 
 
 
 def test_every_reason_is_tested_and_documented() -> None:
-    assert {r for *_, r in MALFORMED} == set(REJECT_REASONS) - {"identity"}  # checked against the key
-    assert REJECT_REASONS == ("payload", "version", "type", "run", "field", "limits", "identity")
+    # identity and implausible are the receiver's (tests/unit/test_authority.py), not decode's
+    assert {r for *_, r in MALFORMED} == set(REJECT_REASONS) - {"identity", "implausible"}
+    assert REJECT_REASONS == (
+        "payload",
+        "version",
+        "type",
+        "run",
+        "field",
+        "limits",
+        "identity",
+        "implausible",
+    )
     assert set(REASON_MEANINGS) == set(REJECT_REASONS)
 
 

@@ -1,0 +1,278 @@
+"""Who may say what, and what can be true: the checks every received message passes after it is decoded.
+
+Two kinds of rule, both without any cryptography (runtime.md §5a):
+
+- **Authority** (:func:`check_key`, stateless, in every process): the key of a message says who published it
+  — its *family* (:data:`cic_swarm.transport.keys.PUBLISHERS`: ``world/*`` the world, ``herder/i/*`` herder i
+  (``meas``: the world), ``ctl/*`` the operator or the world) — and each family carries exactly one message
+  type (:data:`FAMILY_TYPES`). A message of another type on a key (a stop on ``ctl/start``, a command on a
+  measurement key: reason ``type``), of another run than its key's (``run``), or naming another herder than
+  its key's (``identity``: one herder speaking for another, e.g. a command for herder 1 on ``herder/3/cmd``)
+  is rejected. So a herder never takes another's command, and the world never files a command for herder i
+  that came on herder j's key.
+- **Plausibility** (:class:`AgentGuard`, in a herder): what no genuine world or neighbour can send in the
+  run's present state — a tick far ahead of the step the world can have reached (a forged ``k = 2990``
+  made every herder skip to the end), a ``done`` stop before the world can be at its last step, a second
+  information pair (or measurement) for one round from one sender. Each is rejected with reason
+  ``implausible``.
+
+What these rules cannot do: tell a forger from the genuine sender of a message that is plausible — a well-
+formed command on ``herder/1/cmd`` for the open step *is* herder 1's as far as any code can see. That needs
+to know who is on the other end of a link: the certificates and access control of a secure run
+(:mod:`cic_swarm.security`), which enforce the same table in Zenoh itself.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Final, Protocol
+
+from cic_swarm.errors import DecodeError
+from cic_swarm.runtime.clock import Clock
+from cic_swarm.transport.bus import LivelinessEvent
+from cic_swarm.transport.keys import Family, Keys, run_of
+from cic_swarm.transport.messages import (
+    Command,
+    HerderStatus,
+    Info,
+    Measurement,
+    Message,
+    ScenarioDoc,
+    Start,
+    Stop,
+    Tick,
+    WorldStatus,
+)
+
+__all__ = [
+    "FAMILY_TYPES",
+    "AgentGuard",
+    "GuardConfig",
+    "GuardedAgent",
+    "GuardedWorld",
+    "Plausibility",
+    "WorldGuard",
+    "check_key",
+]
+
+log = logging.getLogger("cic_swarm.authority")
+
+FAMILY_TYPES: Final[Mapping[Family, type[Message]]] = {
+    "world/tick": Tick,
+    "world/truth": Tick,
+    "world/status": WorldStatus,
+    "world/scenario": ScenarioDoc,
+    "herder/meas": Measurement,
+    "herder/info": Info,
+    "herder/cmd": Command,
+    "herder/status": HerderStatus,
+    "ctl/start": Start,
+    "ctl/stop": Stop,
+}
+"""The one message type each key family carries."""
+
+
+def check_key(family: tuple[Family, int | None] | None, key: str, msg: Message) -> DecodeError | None:
+    """The authority rules (module docstring) for ``msg`` received on ``key`` of ``family``
+    (:meth:`~cic_swarm.transport.keys.Keys.family`); ``None`` if it passes."""
+    if run_of(key) != msg.run:
+        return DecodeError(f"a {msg.TYPE!r} of run {msg.run!r} on the key {key}", reason="run")
+    if family is None:
+        return None  # not a data key of the run (the endpoint's subscription decides)
+    name, i = family
+    want = FAMILY_TYPES[name]
+    if type(msg) is not want:
+        return DecodeError(f"a {msg.TYPE!r} on {key}, which carries {want.TYPE!r} only", reason="type")
+    herder = getattr(msg, "herder", None)
+    if i is not None and herder != i:
+        return DecodeError(f"a {msg.TYPE!r} of herder {herder} on the key {key}", reason="identity")
+    return None
+
+
+class Plausibility(Protocol):
+    """A stateful check an :class:`~cic_swarm.runtime.endpoint.Endpoint` runs on every event it accepts."""
+
+    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        """The reason to reject this event, or ``None``; sees liveliness events too (never rejected)."""
+        ...
+
+
+class GuardedAgent(Protocol):
+    """What :class:`AgentGuard` reads of a herder (:class:`cic_swarm.agent.main.Agent`)."""
+
+    K: int
+    dt: float
+    round_every: int
+    i: int
+    next_k: int
+    clock: Clock
+    keys: Keys
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """The margins of :class:`AgentGuard` (seconds), generous: a genuine message must never be rejected."""
+
+    min_cmd_timeout_s: float = 0.5
+    """lockstep: the shortest command timeout a world may use — it can pass a step this herder has not
+    commanded only by waiting that long for it (the default timeout is 2 s)."""
+    max_latency_s: float = 2.0
+    """realtime: the longest a tick may take to reach this herder (by then it is useless anyway)."""
+    resync_after_s: float = 2.0
+    """Ticks that all look ahead for this long, with no plausible one among them, are taken as the world's
+    (the world went on without this herder: it was frozen, cut off, or joined late)."""
+
+
+class AgentGuard:
+    """The plausibility rules of herder i (module docstring), on the herder's own clock.
+
+    The world cannot be further than :meth:`bound` steps: in ``lockstep`` it waits for this herder's
+    commands, so it passes the last step this herder commanded (``next_k``) only by one command timeout a
+    step; in ``realtime`` it steps every dt from the start, so it is at most ``(now − t₀)/dt`` with t₀ no
+    earlier than any tick's arrival minus its step's time (less the latency margin). Before the start
+    both bounds apply and the larger wins. The world leaving the roster lifts the bound for the next tick
+    (a herder that lost the world takes its next tick, wherever it is).
+    """
+
+    def __init__(self, agent: GuardedAgent, config: GuardConfig | None = None) -> None:
+        self.agent = agent
+        self.cfg = config if config is not None else GuardConfig()
+        now = agent.clock.now()
+        self.mode: str | None = None
+        self._k_anchor = 0
+        self._t_anchor = now  # the last tick accepted (or the guard's creation: the world waits for us)
+        self._t0 = now  # realtime: the earliest the world's step 0 can have been, on this herder's clock
+        self._ahead_since: float | None = None
+        self._free = False  # the next tick is taken as it comes (the world came back)
+        self._pairs: dict[int, set[int]] = {}  # round tick → senders heard (herder ids; -1: the world)
+        self._alive_world = agent.keys.alive_world
+
+    # -- the world's reach ------------------------------------------------------------------------------
+    def bound(self, now: float) -> int:
+        """The furthest step the world can have reached by ``now``."""
+        a, c = self.agent, self.cfg
+        slack = 2 * max(a.round_every, 1) + 2
+        lockstep = max(a.next_k, self._k_anchor) + 1 + int((now - self._t_anchor) / c.min_cmd_timeout_s)
+        realtime = int((now - self._t0) / a.dt) + math.ceil(c.max_latency_s / a.dt)
+        if self.mode == "lockstep":
+            return lockstep + slack
+        if self.mode == "realtime":
+            return realtime + slack
+        return max(lockstep, realtime) + slack
+
+    def _take(self, tick: Tick, now: float) -> None:
+        self._k_anchor, self._t_anchor = tick.k, now
+        self._t0 = min(self._t0, now - tick.k * self.agent.dt)
+        self._ahead_since = None
+        self._free = False
+
+    def _tick(self, tick: Tick, now: float) -> DecodeError | None:
+        bound = self.bound(now)
+        if self._free or tick.k <= bound:
+            self._take(tick, now)
+            return None
+        if self._ahead_since is None:
+            self._ahead_since = now
+        elif now - self._ahead_since >= self.cfg.resync_after_s:
+            log.warning(
+                "herder %d: ticks ahead of step %d for %.1f s: taking the world's tick %d",
+                self.agent.i,
+                bound,
+                now - self._ahead_since,
+                tick.k,
+            )
+            self._take(tick, now)
+            return None
+        return DecodeError(
+            f"tick {tick.k} is beyond step {bound}, the furthest the world can have reached", "implausible"
+        )
+
+    # -- the checks -------------------------------------------------------------------------------------
+    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        now = self.agent.clock.now()
+        if isinstance(msg, LivelinessEvent):
+            if not msg.alive and msg.key == self._alive_world:
+                self._free = True
+            return None
+        if isinstance(msg, Tick):
+            if msg.k > self.agent.next_k:
+                return self._tick(msg, now)
+            self._seen(msg, now)
+            return None
+        if isinstance(msg, Info | Measurement):
+            return self._round_message(msg, now)
+        if isinstance(msg, Stop) and msg.reason == "done" and self.bound(now) < self.agent.K:
+            return DecodeError(
+                f"a 'done' stop while the world can be at step {self.bound(now)} at most, of {self.agent.K}",
+                "implausible",
+            )
+        if isinstance(msg, Start) and self.mode is None:
+            self.mode = msg.mode
+            self._t0 = now
+        return None
+
+    def _seen(self, tick: Tick, now: float) -> None:
+        """A tick at or behind the herder's frontier: plausible; it anchors the reach if it is the newest."""
+        if tick.k >= self._k_anchor:
+            self._take(tick, now)
+
+    def _round_message(self, msg: Info | Measurement, now: float) -> DecodeError | None:
+        """A pair or a measurement: of a round tick the world can have reached, and the only one of its
+        sender for that round (each herder sends one pair a round, the world one measurement)."""
+        every = self.agent.round_every
+        if every and msg.k % every:
+            return DecodeError(f"a {msg.TYPE!r} at step {msg.k}, not a round tick", "implausible")
+        if isinstance(msg, Info) and msg.round * every != msg.k:
+            return DecodeError(f"an info pair of round {msg.round} at step {msg.k}", "implausible")
+        if msg.k > self.bound(now):
+            return DecodeError(
+                f"a {msg.TYPE!r} of step {msg.k}, beyond the furthest the world can have reached",
+                "implausible",
+            )
+        seen = self._pairs.setdefault(msg.k, set())
+        sender = msg.herder if isinstance(msg, Info) else -1
+        if sender in seen:
+            return DecodeError(f"a second {msg.TYPE!r} of one sender for step {msg.k}", "implausible")
+        seen.add(sender)
+        if len(self._pairs) > 16:  # rounds far behind are of no use (their steps are bounded above)
+            for k in sorted(self._pairs)[:-16]:
+                del self._pairs[k]
+        return None
+
+
+class GuardedWorld(Protocol):
+    """What :class:`WorldGuard` reads of the world (:class:`cic_swarm.world.main.World`)."""
+
+    K: int
+
+    @property
+    def k(self) -> int:
+        """The open step."""
+        ...
+
+    @property
+    def done(self) -> bool: ...
+
+
+class WorldGuard:
+    """The plausibility rules of the world: a ``done`` stop is only ever its own (it stops serving once it has
+    sent it), and no herder commands — or reports — a step further ahead of the open one than a plan reaches
+    (a round and the realtime margin; ``reach_steps``)."""
+
+    def __init__(self, world: GuardedWorld, reach_steps: int) -> None:
+        self.world = world
+        self.reach = reach_steps
+
+    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        if isinstance(msg, Stop) and msg.reason == "done" and not self.world.done:
+            return DecodeError("a 'done' stop the world did not send (it sends the only one)", "implausible")
+        if isinstance(msg, Command | HerderStatus) and msg.k > self.world.k + self.reach:
+            return DecodeError(
+                f"a {msg.TYPE!r} for step {msg.k} while step {self.world.k} is open (plans reach "
+                f"{self.reach} steps)",
+                "implausible",
+            )
+        return None

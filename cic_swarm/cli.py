@@ -7,6 +7,7 @@ internal error (a bug: one line naming the log file that holds the traceback), 1
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 from collections.abc import Callable
@@ -427,14 +428,41 @@ ZenohConfOpt = Annotated[
 MulticastOpt = Annotated[
     bool, typer.Option("--multicast", help="Enable multicast scouting (one LAN only; off by default).")
 ]
+TlsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--tls",
+        help="A `cic-swarm certs` folder: mutual TLS with this process's role certificate and the run's "
+        "access control (endpoints are tls/HOST:PORT).",
+    ),
+]
 
 
 def _bus_config(
-    mode: str, listen: list[str] | None, connect: list[str] | None, zenoh_config: Path | None, multicast: bool
+    mode: str,
+    listen: list[str] | None,
+    connect: list[str] | None,
+    zenoh_config: Path | None,
+    multicast: bool,
+    tls: Path | None = None,
+    role: str = "",
 ) -> Any:
+    """The session config of a command: its flags, over ``--zenoh-config``, and ``--tls`` (the certificates
+    of ``role``, checked first: an expired, foreign or other role's certificate is a one-line error)."""
     from cic_swarm.transport.zenoh_bus import BusConfig
 
     over: dict[str, Any] = {"mode": mode}
+    if tls is not None:
+        from cic_swarm.security.acl import zenoh_settings
+        from cic_swarm.security.certs import load_identity
+
+        over["settings"] = zenoh_settings(load_identity(tls, role))
+        for option, endpoints in (("--listen", listen), ("--connect", connect)):
+            plain = [ep for ep in endpoints or () if not ep.startswith("tls/")]
+            if plain:
+                raise ConfigError(f"{option} {plain[0]}: with --tls every endpoint is tls/HOST:PORT")
+        if mode != "client" and not listen:
+            over["listen"] = ("tls/127.0.0.1:0",)
     if listen:
         over["listen"] = tuple(listen)
     if connect:
@@ -460,6 +488,44 @@ def _graceful_sigterm() -> None:
 
 
 @app.command()
+def certs(
+    directory: Annotated[Path, typer.Argument(help="Folder for the certificates (created if missing).")],
+    herders: Annotated[int, typer.Option("--herders", "-n", min=1, help="N: certificates herder-0 … N-1.")],
+    run: Annotated[
+        str | None, typer.Option("--run", help="The run id the access control is for (default: any run).")
+    ] = None,
+    days: Annotated[float, typer.Option("--days", help="Validity of the certificates, in days.")] = 30.0,
+    force: Annotated[
+        bool, typer.Option("--force", help="Replace certificates already in DIRECTORY.")
+    ] = False,
+) -> None:
+    """A run's certificate authority and a key + certificate per role (world, herder-i, operator, monitor,
+    router), keys 0600, and a Zenoh config per role in DIRECTORY/zenoh/ (mutual TLS + access control)."""
+    from cic_swarm.security.acl import zenoh_json5
+    from cic_swarm.security.certs import load_identity, make_run_certs
+    from cic_swarm.transport.zenoh_bus import MAX_MESSAGE_BYTES
+
+    def go() -> int:
+        made = make_run_certs(directory, herders, run=run, days=days, force=force)
+        conf_dir = directory / "zenoh"
+        conf_dir.mkdir(exist_ok=True)
+        for role in made.roles:
+            identity = load_identity(directory, role)
+            (conf_dir / f"{role}.json5").write_text(
+                zenoh_json5(identity, MAX_MESSAGE_BYTES), encoding="utf-8"
+            )
+        scope = f"run {run}" if run else "any run id"
+        console.print(
+            f"wrote the authority and {len(made.roles)} role certificates ({', '.join(made.roles[:3])} …) for "
+            f"{scope} to {directory}, valid until {made.not_after:%Y-%m-%d %H:%M} UTC; Zenoh configs in "
+            f"{conf_dir}. Give each machine ca.crt and its own role's .crt/.key only (ca.key stays here)."
+        )
+        return 0
+
+    _guard(go)
+
+
+@app.command()
 def up(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
     out: OutOpt = None,
@@ -478,6 +544,13 @@ def up(
         ),
     ] = None,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
+    secure: Annotated[
+        bool,
+        typer.Option(
+            "--secure", help="Make certificates for this run in OUT/certs (1 day) and use them as --tls."
+        ),
+    ] = False,
     roster_timeout: Annotated[
         float, typer.Option(min=0.0, help="How long to wait for every process to join [s].")
     ] = 60.0,
@@ -507,7 +580,11 @@ def up(
         mode_name = get_mode(mode.value).name
         sc = load_scenario(scenario, seed=seed, overrides=sets or ())
         run_id = {} if run is None else {"run": _named("--run", validate_run, run)}
+        if secure and tls is not None:
+            raise ConfigError("give --secure (certificates made for the run) or --tls DIR, not both")
         router = router_listen or loopback_endpoint()
+        if (tls is not None or secure) and router_listen is None:
+            router = "tls/" + router.split("/", 1)[1]
         _named("--router-listen", lambda ep: BusConfig(mode="router", listen=(ep,)), router)
         out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-{mode_name}")
         cfg = UpConfig(
@@ -524,9 +601,21 @@ def up(
             view_port=view_port if view else None,
             **run_id,
         )
+        certs = tls
+        if secure:
+            from cic_swarm.security.certs import make_run_certs
+
+            certs = make_run_certs(out_dir / "certs", sc.N, run=cfg.run, days=1.0, force=True).directory
+        if certs is not None:
+            from cic_swarm.security.certs import herder_role, load_identity
+
+            cfg = dataclasses.replace(cfg, tls_dir=certs.resolve())
+            for role in ("router", "world", "operator", *(herder_role(i) for i in range(sc.N))):
+                load_identity(certs, role)  # every child's certificate checked before any child starts
+        tls_dir = cfg.tls_dir
 
         def make_bus(connect: list[str]) -> Any:
-            return ZenohBus(_bus_config("client", None, connect, zenoh_config, False))
+            return ZenohBus(_bus_config("client", None, connect, zenoh_config, False, tls_dir, "operator"))
 
         err_console.print(
             f"[bold]cic-swarm up[/bold] {sc.name}: router + world + {sc.N} herder processes ({mode_name})"
@@ -573,6 +662,7 @@ def world(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
     multicast: MulticastOpt = False,
     seed: SeedOpt = None,
     sets: SetOpt = None,
@@ -603,7 +693,7 @@ def world(
             mode=mode.value,
             start_timeout_s=start_timeout,
         )
-        with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast)) as bus:
+        with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast, tls, "world")) as bus:
             summary = run_world(cfg, bus)
         console.print(
             f"world {run}: {'SUCCESS' if passed(summary) else 'FAILED'}, max error "
@@ -621,6 +711,7 @@ def agent(
     connect: ConnectOpt = None,
     listen: ListenOpt = None,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
     multicast: MulticastOpt = False,
     seed: SeedOpt = None,
     join_timeout: Annotated[
@@ -638,7 +729,8 @@ def agent(
                 "agent: give --connect ENDPOINT (the router or the world), --zenoh-config, or --multicast"
             )
         cfg = AgentConfig(run=run, herder=id, join_timeout_s=join_timeout, seed=seed)
-        with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast)) as bus:
+        conf = _bus_config("peer", listen, connect, zenoh_config, multicast, tls, f"herder-{id}")
+        with ZenohBus(conf) as bus:
             ticks = run_agent(cfg, bus)
         console.print(f"herder {id} of run {run}: processed {ticks} ticks")
         return 0
@@ -653,6 +745,7 @@ def router(
     ],
     connect: ConnectOpt = None,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
 ) -> None:
     """A Zenoh router session: the rendezvous for peers on other machines (runs until SIGINT/SIGTERM)."""
     from cic_swarm.runtime.clock import WallClock
@@ -661,7 +754,7 @@ def router(
     def go() -> int:
         _graceful_sigterm()
         clock = WallClock()
-        with ZenohBus(_bus_config("router", listen, connect, zenoh_config, False)):
+        with ZenohBus(_bus_config("router", listen, connect, zenoh_config, False, tls, "router")):
             err_console.print(f"router listening on {', '.join(listen)}")
             try:
                 while True:
@@ -681,6 +774,7 @@ MonitorConnect = Annotated[
 def list_cmd(
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
     listen_for: Annotated[
         float,
         typer.Option(
@@ -697,7 +791,7 @@ def list_cmd(
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
-        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False, tls, "monitor")) as bus:
             rows = roster(bus, listen_for)
         if as_json:
             typer.echo(json.dumps(rows, indent=2))
@@ -713,6 +807,7 @@ def echo(
     key: Annotated[str, typer.Argument(help="A key expression, e.g. 'cic/@v1/RUN/herder/*/status'.")],
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
     count: Annotated[int, typer.Option(min=0, help="Stop after this many messages (0 = no limit).")] = 0,
     timeout: Annotated[float, typer.Option(min=0.0, help="Stop after this long [s] (0 = no limit).")] = 0.0,
 ) -> None:
@@ -721,7 +816,7 @@ def echo(
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
-        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False, tls, "monitor")) as bus:
             for line in echo_lines(bus, key, count=count, timeout_s=timeout):
                 typer.echo(line)
         return 0
@@ -734,6 +829,7 @@ def hz(
     key: Annotated[str, typer.Argument(help="A key expression.")],
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
     window: Annotated[float, typer.Option(min=0.01, help="Averaging window [s].")] = 1.0,
     duration: Annotated[float, typer.Option(min=0.0, help="Stop after this long [s] (0 = no limit).")] = 0.0,
 ) -> None:
@@ -742,7 +838,7 @@ def hz(
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
-        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False, tls, "monitor")) as bus:
             for line in rate_lines(bus, key, window_s=window, duration_s=duration):
                 typer.echo(line)
         return 0
@@ -869,6 +965,7 @@ def record(
         float, typer.Option(min=0.0, help="Stop after this many seconds (0: at the run's end, or Ctrl-C).")
     ] = 0.0,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
     no_derived: Annotated[
         bool, typer.Option("--no-derived", help="Only the wire channels (no Foxglove scene and plots).")
     ] = False,
@@ -886,7 +983,7 @@ def record(
             duration_s=duration,
             derived=not no_derived,
         )
-        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus:
+        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False, tls, "monitor")) as bus:
             try:
                 stats = record_run(bus, cfg)
             except KeyboardInterrupt:
@@ -936,6 +1033,7 @@ def view(
     ] = "127.0.0.1",
     duration: Annotated[float, typer.Option(min=0.0, help="Stop after this many seconds (0: Ctrl-C).")] = 0.0,
     zenoh_config: ZenohConfOpt = None,
+    tls: TlsOpt = None,
 ) -> None:
     """Serve the live run RUN to Foxglove (WebSocket): the 3-D scene, each herder's estimate, error/RMSE/NEES plots."""
     from cic_swarm.record.view import View, ViewConfig, serve_view
@@ -945,7 +1043,8 @@ def view(
     def go() -> int:
         _graceful_sigterm()
         cfg = ViewConfig(run=_named("--run", validate_run, run), host=host, port=port, duration_s=duration)
-        with ZenohBus(_bus_config("client", None, connect, zenoh_config, False)) as bus, View(cfg) as v:
+        conf = _bus_config("client", None, connect, zenoh_config, False, tls, "monitor")
+        with ZenohBus(conf) as bus, View(cfg) as v:
             err_console.print(
                 f"view of run {cfg.run}: open {v.url} in Foxglove", soft_wrap=True, highlight=False
             )

@@ -97,6 +97,7 @@ class UpConfig:
     zenoh_config: Path | None = None  # a Zenoh JSON5 file for every child (their flags override it)
     record: Path | None = None  # a `record` child writes the run to this MCAP file
     view_port: int | None = None  # a `view` child serves the live Foxglove WebSocket on this port
+    tls_dir: Path | None = None  # a `cic-swarm certs` folder: every child runs mutual TLS with its role's
     python: str = sys.executable
 
 
@@ -157,9 +158,10 @@ class Supervisor:
         return child
 
     def _zenoh_file(self) -> list[str]:
-        return (
-            [] if self.cfg.zenoh_config is None else ["--zenoh-config", str(self.cfg.zenoh_config.resolve())]
-        )
+        """The Zenoh options every child gets: ``--zenoh-config`` and ``--tls`` (if given)."""
+        c = self.cfg
+        conf = [] if c.zenoh_config is None else ["--zenoh-config", str(c.zenoh_config.resolve())]
+        return conf + ([] if c.tls_dir is None else ["--tls", str(c.tls_dir)])
 
     def start_router(self) -> None:
         self._spawn("router", ["router", "--listen", self.router, *self._zenoh_file()])
@@ -206,7 +208,7 @@ class Supervisor:
             "--connect",
             self.router,
             "--listen",
-            "tcp/127.0.0.1:0",
+            "tcp/127.0.0.1:0" if c.tls_dir is None else "tls/127.0.0.1:0",
             *self._zenoh_file(),
             *([] if c.seed is None else ["--seed", str(c.seed)]),
         ]

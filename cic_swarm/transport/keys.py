@@ -270,6 +270,11 @@ class Keys:
             raise ConfigError(f"monitor name must be one plain key chunk, got {name!r}")
         return f"{self._root}/monitor/{name}"
 
+    @property
+    def monitor_all(self) -> str:
+        """``…/monitor/*``: the liveliness tokens of every monitor (:meth:`monitor_token`)."""
+        return f"{self._root}/monitor/*"
+
     def roster_keys(self, herders: range | list[int] | tuple[int, ...], *, world: bool = True) -> set[str]:
         """The liveliness keys a complete run must show: the world (if ``world``) and each herder."""
         keys = {self.alive_herder(i) for i in herders}

@@ -56,8 +56,17 @@ from cic_swarm.transport.bus import (
     validate_key_expr,
     wait_roster,
 )
+from cic_swarm.transport.messages import MAX_PAYLOAD_BYTES
 
-__all__ = ["BusConfig", "Mode", "ZenohBus", "free_port", "loopback_endpoint", "zenoh_key_intersects"]
+__all__ = [
+    "MAX_MESSAGE_BYTES",
+    "BusConfig",
+    "Mode",
+    "ZenohBus",
+    "free_port",
+    "loopback_endpoint",
+    "zenoh_key_intersects",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -72,6 +81,10 @@ _QUERY_BACKLOG: Final = 256
 _QUERY_POLL_S: Final = 0.5
 _QUERY_JOIN_S: Final = 2.0
 DEFAULT_LISTEN: Final[tuple[str, ...]] = ("tcp/127.0.0.1:0",)
+MAX_MESSAGE_BYTES: Final = MAX_PAYLOAD_BYTES + 64 * 1024
+"""The largest message a session takes in (``transport/link/rx/max_message_size``): the decoder's payload limit
+(4 MiB; the largest real message, the information pair at d = 110, is ~100 kB) plus 64 KiB for key and headers.
+Zenoh's default is 1 GiB: a 50 MB payload was reassembled, then rejected by the decoder."""
 
 
 def _endpoints(name: str, value: object) -> tuple[str, ...]:
@@ -117,6 +130,13 @@ class BusConfig:
     config_file
         A Zenoh JSON5 file read first; the fields above are then written over it. Use :meth:`from_file`
         to take the fields from the file instead.
+    max_message_bytes
+        The largest message this session reassembles (Zenoh ``transport/link/rx/max_message_size``): a
+        larger one is dropped by the transport, fragment by fragment, before it is ever whole in memory.
+        Default: :data:`MAX_MESSAGE_BYTES`, the decoder's payload limit plus room for the headers.
+    settings
+        Zenoh settings written last, as ``(path, JSON value)`` pairs — the secure profile's TLS and access
+        control (:func:`cic_swarm.security.acl.zenoh_settings`).
     """
 
     mode: Mode = "peer"
@@ -126,6 +146,8 @@ class BusConfig:
     gossip: bool = True
     lease_s: float = 2.5
     config_file: str | None = field(default=None)
+    max_message_bytes: int = 0  # 0: MAX_MESSAGE_BYTES (set in __post_init__)
+    settings: tuple[tuple[str, str], ...] = ()
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -147,6 +169,11 @@ class BusConfig:
             raise ConfigError(f"BusConfig.lease_s must be in [{MIN_LEASE_S}, {MAX_LEASE_S}] s, got {lease!r}")
         if self.mode == "client" and not self.connect:
             raise ConfigError("BusConfig: client mode needs at least one connect endpoint")
+        size = self.max_message_bytes or MAX_MESSAGE_BYTES
+        if isinstance(size, bool) or not isinstance(size, int) or not 4096 <= size <= 2**30:
+            raise ConfigError(f"BusConfig.max_message_bytes must be an int in [4096, 2**30], got {size!r}")
+        object.__setattr__(self, "max_message_bytes", size)
+        object.__setattr__(self, "settings", tuple((str(k), str(v)) for k, v in self.settings))
         if self.config_file is not None:
             path = Path(self.config_file)
             if not path.is_file():
@@ -200,12 +227,14 @@ class BusConfig:
             "scouting/multicast/enabled": self.multicast,
             "scouting/gossip/enabled": self.gossip,
             "transport/link/tx/lease": round(self.lease_s * 1000.0),
+            "transport/link/rx/max_message_size": self.max_message_bytes,
         }
-        for key, value in settings.items():
+        pairs = [(key, json.dumps(value)) for key, value in settings.items()] + list(self.settings)
+        for key, text in pairs:
             try:
-                conf.insert_json5(key, json.dumps(value))
+                conf.insert_json5(key, text)
             except zenoh.ZError as exc:
-                raise ConfigError(f"zenoh rejected {key} = {value!r}: {exc}") from None
+                raise ConfigError(f"zenoh rejected {key} = {text[:200]}: {_zerror(exc)}") from None
         return conf
 
 

@@ -425,6 +425,12 @@ LAYERS: dict[str, tuple[str, ...]] = {
     ),
     "cic_swarm.sweep": (*_INNER, "cic_swarm.sim"),  # Monte-Carlo studies: many sim runs
     "cic_swarm.monitor": ("cic_swarm.errors", "cic_swarm.transport", "cic_swarm.runtime.clock"),
+    "cic_swarm.security": (
+        "cic_swarm.security",
+        "cic_swarm.errors",
+        "cic_swarm.transport.keys",
+        "cic_swarm.runtime.clock",
+    ),
     "cic_swarm.plot": ("cic_swarm.errors",),
     "cic_swarm.report": (),
 }

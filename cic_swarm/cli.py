@@ -938,6 +938,9 @@ def bench_runtime(
     repeat: Annotated[
         int, typer.Option(min=1, help="Timed runs per mode and herder count; the median run is reported.")
     ] = 1,
+    secure: Annotated[
+        bool, typer.Option("--secure", help="Each run also over mutual TLS + access control, right after it.")
+    ] = False,
 ) -> None:
     """sim vs lockstep `up` (wall time, ratio, messages and bytes per second) and realtime lateness, 3/5/10 herders."""
     from cic_swarm.bench.runtime import run_runtime_bench
@@ -947,7 +950,7 @@ def bench_runtime(
             counts = tuple(int(v) for v in herders.split(","))
         except ValueError:
             raise ConfigError(f"--herders: expected comma-separated integers, got {herders!r}") from None
-        run_runtime_bench(counts, duration, console, repeat)
+        run_runtime_bench(counts, duration, console, repeat, secure)
         return 0
 
     _guard(go)

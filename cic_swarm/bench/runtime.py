@@ -57,14 +57,17 @@ def run_runtime_bench(
     duration_s: float = 10.0,
     console: Console | None = None,
     repeat: int = 1,
+    secure: bool = False,
 ) -> list[dict[str, Any]]:
     """``repeat`` timed runs of each mode per herder count; the median run is reported — by wall time in
     lockstep, by missed commands in realtime; the upper median for an even count — and the lockstep cell shows
-    the range over all runs."""
+    the range over all runs. ``secure``: each run again over mutual TLS with access control (``up --secure``),
+    right after its plain twin, so both see the same machine load."""
     if repeat < 1:
         raise ValueError(f"repeat must be >= 1, got {repeat}")
     console = console or Console()
     rows: list[dict[str, Any]] = []
+    variants = ("tcp", "tls") if secure else ("tcp",)
     with tempfile.TemporaryDirectory(prefix="cic-bench-") as tmp:
         for n in herder_counts:
             path = Path(tmp) / f"cic-{n}.toml"
@@ -72,64 +75,118 @@ def run_runtime_bench(
             sc = load_scenario(path)
             console.print(f"[bold]{n} herders[/bold]: sim …")
             sim = run_sim(loads_scenario(path.read_text(), path.name)).summary
-            row: dict[str, Any] = {
-                "herders": n,
-                "sim_wall_s": sim["wall_time_s"],
-                "sim_rtf": sim["real_time_factor"],
+            certs = None
+            if secure:
+                from cic_swarm.security.certs import make_run_certs
+
+                certs = make_run_certs(Path(tmp) / f"certs-{n}", n, days=1.0).directory
+            by_variant: dict[str, dict[str, Any]] = {
+                v: {
+                    "herders": n,
+                    "transport": v,
+                    "sim_wall_s": sim["wall_time_s"],
+                    "sim_rtf": sim["real_time_factor"],
+                }
+                for v in variants
             }
             for mode in ("lockstep", "realtime"):
                 # Timed without the traffic counter (a subscriber to every key, in this process, that would
                 # compete for the same 2 cores); the wire traffic comes from a second, counted lockstep run.
-                runs = []
+                runs: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
                 for r in range(repeat):
-                    console.print(f"[bold]{n} herders[/bold]: up --mode {mode} ({r + 1}/{repeat}) …")
-                    runs.append(_up(path, sc, Path(tmp) / f"{n}-{mode}-{r}", mode, count_traffic=False))
-                key = "wall_time_s" if mode == "lockstep" else "missed_commands"
-                runs.sort(key=lambda x: x[key] if mode == "lockstep" else x["runtime"][key])
-                s = runs[len(runs) // 2]
-                if mode == "lockstep":
-                    console.print(f"[bold]{n} herders[/bold]: up --mode lockstep, counting the traffic …")
-                    counted = _up(path, sc, Path(tmp) / f"{n}-counted", mode, count_traffic=True)
-                    traffic_wall = counted["wall_time_s"]
-                    traffic = counted["traffic"]
-                wall = s["wall_time_s"]
-                rt = s["runtime"]
-                row[mode] = {
-                    "wall_s": wall,
-                    "rtf": s["real_time_factor"],
-                    "success": s["success"],
-                    "missed_commands": rt["missed_commands"],
-                    "missed_rounds": rt["missed_rounds"],
-                    "latency_p50_ms": rt["command_latency_ms_p50"],
-                    "latency_p99_ms": rt["command_latency_ms_p99"],
-                    "tick_late_p50_ms": rt["tick_lateness_ms_p50"],
-                    "tick_late_p99_ms": rt["tick_lateness_ms_p99"],
-                    "gossip_age_p50_ms": rt["gossip_age_ms_p50"],
-                    "gossip_age_p99_ms": rt["gossip_age_ms_p99"],
-                    "final_error_max_m": s["final_error_max_m"],
-                    "commands": sc.steps * n,
-                    "repeat": repeat,
-                    "rtf_all": [x["real_time_factor"] for x in runs],
-                    "tick_late_p99_all": [x["runtime"]["tick_lateness_ms_p99"] for x in runs],
-                    "missed_commands_all": [x["runtime"]["missed_commands"] for x in runs],
-                    "missed_rounds_all": [x["runtime"]["missed_rounds"] for x in runs],
-                }
-                if mode == "lockstep":
-                    row["ratio_lockstep_over_sim"] = wall / sim["wall_time_s"]
-                    row[mode]["msg_per_s"] = traffic["messages"] / traffic_wall
-                    row[mode]["kib_per_s"] = traffic["bytes"] / traffic_wall / 1024
-                    row[mode]["msg_per_sim_s"] = traffic["messages"] / duration_s
-            rows.append(row)
+                    for v in variants:
+                        console.print(
+                            f"[bold]{n} herders[/bold]: up --mode {mode} over {v} ({r + 1}/{repeat}) …"
+                        )
+                        tls = certs if v == "tls" else None
+                        out = Path(tmp) / f"{n}-{mode}-{v}-{r}"
+                        runs[v].append(_up(path, sc, out, mode, count_traffic=False, tls_dir=tls))
+                for v in variants:
+                    tls = certs if v == "tls" else None
+                    _cell(by_variant[v], mode, runs[v], sc, n, duration_s, sim, path, Path(tmp), console, tls)
+            rows += by_variant.values()
     console.print(render_runtime_tables(rows, duration_s))
     return rows
 
 
-def _up(path: Path, sc: Scenario, out: Path, mode: str, *, count_traffic: bool) -> dict[str, Any]:
+def _cell(
+    row: dict[str, Any],
+    mode: str,
+    runs: list[dict[str, Any]],
+    sc: Scenario,
+    n: int,
+    duration_s: float,
+    sim: dict[str, Any],
+    path: Path,
+    tmp: Path,
+    console: Console,
+    tls_dir: Path | None,
+) -> None:
+    """One mode's figures of one row, from its repeated runs (and a counted lockstep run for the traffic)."""
+    key = "wall_time_s" if mode == "lockstep" else "missed_commands"
+    runs.sort(key=lambda x: x[key] if mode == "lockstep" else x["runtime"][key])
+    s = runs[len(runs) // 2]
+    rt = s["runtime"]
+    wall = s["wall_time_s"]
+    row[mode] = {
+        "wall_s": wall,
+        "rtf": s["real_time_factor"],
+        "success": s["success"],
+        "missed_commands": rt["missed_commands"],
+        "missed_rounds": rt["missed_rounds"],
+        "latency_p50_ms": rt["command_latency_ms_p50"],
+        "latency_p99_ms": rt["command_latency_ms_p99"],
+        "tick_late_p50_ms": rt["tick_lateness_ms_p50"],
+        "tick_late_p99_ms": rt["tick_lateness_ms_p99"],
+        "gossip_age_p50_ms": rt["gossip_age_ms_p50"],
+        "gossip_age_p99_ms": rt["gossip_age_ms_p99"],
+        "final_error_max_m": s["final_error_max_m"],
+        "commands": sc.steps * n,
+        "repeat": len(runs),
+        "rtf_all": [x["real_time_factor"] for x in runs],
+        "tick_late_p99_all": [x["runtime"]["tick_lateness_ms_p99"] for x in runs],
+        "missed_commands_all": [x["runtime"]["missed_commands"] for x in runs],
+        "missed_rounds_all": [x["runtime"]["missed_rounds"] for x in runs],
+    }
+    if mode == "lockstep":
+        console.print(
+            f"[bold]{n} herders[/bold]: up --mode lockstep over {row['transport']}, counting the traffic …"
+        )
+        counted = _up(
+            path, sc, tmp / f"{n}-counted-{row['transport']}", mode, count_traffic=True, tls_dir=tls_dir
+        )
+        traffic, traffic_wall = counted["traffic"], counted["wall_time_s"]
+        row["ratio_lockstep_over_sim"] = wall / sim["wall_time_s"]
+        row[mode]["msg_per_s"] = traffic["messages"] / traffic_wall
+        row[mode]["kib_per_s"] = traffic["bytes"] / traffic_wall / 1024
+        row[mode]["msg_per_sim_s"] = traffic["messages"] / duration_s
+
+
+def _up(
+    path: Path, sc: Scenario, out: Path, mode: str, *, count_traffic: bool, tls_dir: Path | None = None
+) -> dict[str, Any]:
     from cic_swarm.supervisor import UpConfig, run_up
     from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
 
-    cfg = UpConfig(scenario_ref=str(path), scenario=sc, out_dir=out, mode=mode, count_traffic=count_traffic)
-    return run_up(cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c))), loopback_endpoint())
+    cfg = UpConfig(
+        scenario_ref=str(path),
+        scenario=sc,
+        out_dir=out,
+        mode=mode,
+        count_traffic=count_traffic,
+        tls_dir=tls_dir,
+    )
+    router = loopback_endpoint()
+    settings: tuple[tuple[str, str], ...] = ()
+    if tls_dir is not None:
+        from cic_swarm.security.acl import zenoh_settings
+        from cic_swarm.security.certs import load_identity
+
+        router = "tls/" + router.split("/", 1)[1]
+        settings = zenoh_settings(load_identity(tls_dir, "operator"))
+    return run_up(
+        cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c), settings=settings)), router
+    )
 
 
 def _worst(row: dict[str, Any], key: str) -> str:
@@ -149,6 +206,7 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
     t = Table(title=f"Runtime: sim vs processes over Zenoh (CIC, {duration_s:g} s simulated, loopback)")
     for c in (
         "herders",
+        "link",
         "sim wall [s]",
         "lockstep wall [s]",
         "lockstep / sim",
@@ -167,6 +225,7 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
         lk, rt = r["lockstep"], r["realtime"]
         t.add_row(
             str(r["herders"]),
+            r.get("transport", "tcp"),
             _f(r["sim_wall_s"], ".2f"),
             _f(lk["wall_s"], ".2f"),
             _f(r["ratio_lockstep_over_sim"], ".1f") + "×",

@@ -312,6 +312,11 @@ class ZenohBus:
                 if self._config.connect and self._config.mode == "client"
                 else ""
             )
+            if check and any(ep.startswith("tls/") for ep in self._config.connect):
+                check += (
+                    " Over TLS the far end also refuses a certificate of another run's authority, an expired "
+                    "one, or none: use the --tls folder of the run"
+                )
             raise TransportError(
                 f"cannot open a zenoh {self._config.mode} session ({where}): {_zerror(exc)}{check}"
             ) from None

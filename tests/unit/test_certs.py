@@ -196,3 +196,17 @@ def test_the_shipped_secure_example_is_what_the_code_generates() -> None:
 
 if __name__ == "__main__":
     EXAMPLE.write_text(render_example(), encoding="utf-8")
+
+
+def test_tls_and_a_zenoh_config_file_combine(folder: Path, tmp_path: Path) -> None:
+    """--zenoh-config is read first, the flags and --tls are written over it."""
+    from cic_swarm.cli import _bus_config
+
+    conf_file = tmp_path / "z.json5"
+    conf_file.write_text('{ mode: "peer", transport: { link: { tx: { lease: 3000 } } } }')
+    conf = _bus_config("peer", None, ["tls/127.0.0.1:7447"], conf_file, False, folder, "herder-2")
+    assert conf.config_file == str(conf_file) and conf.lease_s == 3.0
+    assert conf.listen == ("tls/127.0.0.1:0",) and conf.connect == ("tls/127.0.0.1:7447",)
+    z = conf.to_zenoh()
+    assert json.loads(z.get_json("transport/link/tls/listen_certificate")).endswith("herder-2.crt")
+    assert json.loads(z.get_json("transport/link/protocols")) == ["tls"]

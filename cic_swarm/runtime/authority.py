@@ -40,6 +40,7 @@ from cic_swarm.transport.messages import (
     Info,
     Measurement,
     Message,
+    Roster,
     ScenarioDoc,
     Start,
     Stop,
@@ -69,6 +70,7 @@ FAMILY_TYPES: Final[Mapping[Family, type[Message]]] = {
     "herder/info": Info,
     "herder/cmd": Command,
     "herder/status": HerderStatus,
+    "world/roster": Roster,
     "ctl/start": Start,
     "ctl/stop": Stop,
 }
@@ -90,6 +92,9 @@ def check_key(family: tuple[Family, int | None] | None, key: str, msg: Message) 
     if i is not None and herder != i:
         return DecodeError(f"a {msg.TYPE!r} of herder {herder} on the key {key}", reason="identity")
     return None
+
+
+_UNBOUNDED: Final = 2**62
 
 
 class Plausibility(Protocol):
@@ -132,9 +137,11 @@ class AgentGuard:
     The world cannot be further than :meth:`bound` steps: in ``lockstep`` it waits for this herder's
     commands, so it passes the last step this herder commanded (``next_k``) only by one command timeout a
     step; in ``realtime`` it steps every dt from the start, so it is at most ``(now − t₀)/dt`` with t₀ no
-    earlier than any tick's arrival minus its step's time (less the latency margin). Before the start
-    both bounds apply and the larger wins. The world leaving the roster lifts the bound for the next tick
-    (a herder that lost the world takes its next tick, wherever it is).
+    earlier than any tick's arrival minus its step's time, nor than the start's ``t0`` (less the latency
+    margin). Before the start both bounds apply and the larger wins. The world leaving the roster lifts the
+    bound for the next tick (a herder that lost the world takes its next tick, wherever it is), and a world
+    roster without this herder lifts the lockstep bound until one names it again (the world steps without
+    it: a herder that was lost, or restarted, joins the run where it is).
     """
 
     def __init__(self, agent: GuardedAgent, config: GuardConfig | None = None) -> None:
@@ -147,6 +154,7 @@ class AgentGuard:
         self._t0 = now  # realtime: the earliest the world's step 0 can have been, on this herder's clock
         self._ahead_since: float | None = None
         self._free = False  # the next tick is taken as it comes (the world came back)
+        self._dropped = False  # the world's roster leaves this herder out: it does not wait for it
         self._pairs: dict[int, set[int]] = {}  # round tick → senders heard (herder ids; -1: the world)
         self._alive_world = agent.keys.alive_world
 
@@ -157,6 +165,8 @@ class AgentGuard:
         slack = 2 * max(a.round_every, 1) + 2
         lockstep = max(a.next_k, self._k_anchor) + 1 + int((now - self._t_anchor) / c.min_cmd_timeout_s)
         realtime = int((now - self._t0) / a.dt) + math.ceil(c.max_latency_s / a.dt)
+        if self._dropped:
+            lockstep = _UNBOUNDED
         if self.mode == "lockstep":
             return lockstep + slack
         if self.mode == "realtime":
@@ -209,9 +219,17 @@ class AgentGuard:
                 f"a 'done' stop while the world can be at step {self.bound(now)} at most, of {self.agent.K}",
                 "implausible",
             )
+        if isinstance(msg, Roster):
+            if msg.k > self.bound(now):
+                return DecodeError(f"a roster of step {msg.k}, beyond the world's reach", "implausible")
+            self._dropped = self.agent.i not in msg.live
         if isinstance(msg, Start) and self.mode is None:
             self.mode = msg.mode
-            self._t0 = now
+            # step 0 is at the start's t0 on the world's clock (or later): no earlier than its receipt here,
+            # nor than t0 read on this herder's clock (a herder restarted in a run receives the start late)
+            # (but never further back than the run lasts: its steps are all that can have passed)
+            ago = min(max(0.0, self.agent.clock.wall() - msg.t0), self.agent.K * self.agent.dt)
+            self._t0 = now - ago
         return None
 
     def _seen(self, tick: Tick, now: float) -> None:

@@ -18,8 +18,8 @@ monitor    nothing; subscribes to everything (``list``, ``echo``, ``hz``)
 router     anything (it forwards the others' messages; it is trusted to check them at its own ingress)
 ========== ================================================================================================
 
-Each role subscribes only to what it needs (a herder: ``world/tick``, its own ``meas``, every ``info``,
-``ctl/*`` and the roster). Everything may go out (``egress``) to every member: members only receive what they
+Each role subscribes only to what it needs (a herder: ``world/tick``, ``world/roster``, its own ``meas``,
+every ``info``, ``ctl/*`` and the liveliness roster). Everything may go out (``egress``) to every member: members only receive what they
 subscribed to. Default: deny — a certificate of no role, or none at all, gets nothing through (and without a
 certificate of the run's authority, no TLS link is made in the first place).
 """
@@ -85,7 +85,7 @@ def _role_rules(role: str, k: Keys) -> list[Rule]:
     if role.startswith("herder-"):
         i = int(role.split("-")[1])
         own = [k.herder_info(i), k.herder_cmd(i), k.herder_status(i)]
-        subs = [k.world_tick, k.herder_meas(i), k.herders("info"), k.ctl_all]
+        subs = [k.world_tick, k.world_roster, k.herder_meas(i), k.herders("info"), k.ctl_all]
         return [
             _rule(f"{role}-put", ["put"], own),
             _rule(f"{role}-sub", ["declare_subscriber"], subs),

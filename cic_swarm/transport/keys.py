@@ -41,6 +41,7 @@ Family = Literal[
     "world/tick",
     "world/truth",
     "world/status",
+    "world/roster",
     "world/scenario",
     "herder/meas",
     "herder/info",
@@ -57,6 +58,7 @@ PUBLISHERS: Final[dict[Family, tuple[Role, ...]]] = {
     "world/tick": ("world",),
     "world/truth": ("world",),
     "world/status": ("world",),
+    "world/roster": ("world",),
     "world/scenario": ("world",),  # the queryable's replies
     "herder/meas": ("world",),
     "herder/info": ("herder",),  # herder i on its own key only

@@ -112,7 +112,8 @@ def guard(mode: str | None = "lockstep") -> tuple[AgentGuard, FakeAgent]:
     agent = FakeAgent()
     g = AgentGuard(agent)
     if mode is not None:
-        assert g(K.ctl_start, Start(run="r", mode=mode, t0=0.0, herders=[0, 1, 2])) is None
+        start = Start(run="r", mode=mode, t0=agent.clock.wall(), herders=[0, 1, 2])
+        assert g(K.ctl_start, start) is None
     return g, agent
 
 
@@ -238,3 +239,30 @@ def test_endpoint_counts_a_plausibility_rejection_by_reason() -> None:
     got = ep.try_next()
     assert isinstance(got, tuple) and got[1].k == 0
     assert ep.try_next() is None and ep.rejected == {"implausible": 1}
+
+
+def test_a_world_roster_without_this_herder_lifts_the_lockstep_bound_until_one_names_it() -> None:
+    """The world steps without a lost (or restarted) herder: its next tick is taken wherever the run is."""
+    from cic_swarm.transport.messages import Roster
+
+    g, a = guard("lockstep")
+    assert g(K.world_tick, tick(0)) is None
+    assert reason(g(K.world_roster, Roster(run="r", k=2000, live=[1, 2]))) == "implausible"  # beyond reach
+    assert g(K.world_roster, Roster(run="r", k=5, live=[1, 2])) is None
+    assert g(K.world_tick, tick(2000)) is None
+    assert g(K.world_roster, Roster(run="r", k=2000, live=[0, 1, 2])) is None
+    a.next_k = 2010
+    assert reason(g(K.world_tick, tick(2900))) == "implausible"
+
+
+def test_realtime_a_herder_started_late_reads_step_zero_off_the_starts_t0() -> None:
+    agent = FakeAgent()
+    agent.clock.advance(50.0)
+    g = AgentGuard(agent)
+    start = Start(run="r", mode="realtime", t0=agent.clock.wall() - 25.0, herders=[0, 1, 2])
+    assert g(K.ctl_start, start) is None
+    assert g(K.world_tick, tick(2500)) is None  # 25 s into the run
+    assert reason(g(K.world_tick, tick(2990))) == "implausible"
+    forged = AgentGuard(FakeAgent())  # a start from the epoch: no further back than the run lasts (30 s)
+    assert forged(K.ctl_start, Start(run="r", mode="realtime", t0=0.0, herders=[0])) is None
+    assert forged(K.world_tick, tick(3000)) is None and forged.bound(0.0) < 3000 + 2 * 2 * R + 300

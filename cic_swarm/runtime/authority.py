@@ -122,8 +122,9 @@ class GuardConfig:
     """The margins of :class:`AgentGuard` (seconds), generous: a genuine message must never be rejected."""
 
     min_cmd_timeout_s: float = 0.5
-    """lockstep: the shortest command timeout a world may use — it can pass a step this herder has not
-    commanded only by waiting that long for it (the default timeout is 2 s)."""
+    """lockstep: the shortest command timeout a world may use (the default is 2 s). Within this long of its
+    last tick a herder is still waited for, so the world cannot be past the steps it commanded; once it has
+    been silent longer, the world may have dropped it after one wait and gone on, anywhere."""
     max_latency_s: float = 2.0
     """realtime: the longest a tick may take to reach this herder (by then it is useless anyway)."""
     resync_after_s: float = 2.0
@@ -135,8 +136,9 @@ class AgentGuard:
     """The plausibility rules of herder i (module docstring), on the herder's own clock.
 
     The world cannot be further than :meth:`bound` steps: in ``lockstep`` it waits for this herder's
-    commands, so it passes the last step this herder commanded (``next_k``) only by one command timeout a
-    step; in ``realtime`` it steps every dt from the start, so it is at most ``(now − t₀)/dt`` with t₀ no
+    commands, so it is not past the steps this herder commanded (``next_k``) while it waits — within the
+    shortest command timeout of the herder's last tick; after that, and while the world's roster leaves the
+    herder out, it may be anywhere; in ``realtime`` it steps every dt from the start, so it is at most ``(now − t₀)/dt`` with t₀ no
     earlier than any tick's arrival minus its step's time, nor than the start's ``t0`` (less the latency
     margin). Before the start both bounds apply and the larger wins. The world leaving the roster lifts the
     bound for the next tick (a herder that lost the world takes its next tick, wherever it is), and a world
@@ -163,10 +165,10 @@ class AgentGuard:
         """The furthest step the world can have reached by ``now``."""
         a, c = self.agent, self.cfg
         slack = 2 * max(a.round_every, 1) + 2
-        lockstep = max(a.next_k, self._k_anchor) + 1 + int((now - self._t_anchor) / c.min_cmd_timeout_s)
-        realtime = int((now - self._t0) / a.dt) + math.ceil(c.max_latency_s / a.dt)
-        if self._dropped:
+        lockstep = max(a.next_k, self._k_anchor) + 1
+        if self._dropped or now - self._t_anchor >= c.min_cmd_timeout_s:
             lockstep = _UNBOUNDED
+        realtime = int((now - self._t0) / a.dt) + math.ceil(c.max_latency_s / a.dt)
         if self.mode == "lockstep":
             return lockstep + slack
         if self.mode == "realtime":
@@ -220,9 +222,12 @@ class AgentGuard:
                 "implausible",
             )
         if isinstance(msg, Roster):
-            if msg.k > self.bound(now):
+            dropped = self.agent.i not in msg.live  # the world says it steps without us: wherever it is
+            if not dropped and msg.k > self.bound(now):
                 return DecodeError(f"a roster of step {msg.k}, beyond the world's reach", "implausible")
-            self._dropped = self.agent.i not in msg.live
+            self._dropped = dropped
+            if not dropped and msg.k > self._k_anchor:  # (taken back:) the world steps with us from k on
+                self._k_anchor, self._t_anchor = msg.k, now
         if isinstance(msg, Start) and self.mode is None:
             self.mode = msg.mode
             # step 0 is at the start's t0 on the world's clock (or later): no earlier than its receipt here,

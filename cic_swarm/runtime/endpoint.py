@@ -102,7 +102,7 @@ class Endpoint:
         self._routes: dict[Channel[Any], _Route] = {}
         self._subs: list[Subscription[Any]] = []
         self._ignored: set[str] = set()
-        self._families: dict[str, tuple[Family, int | None] | None] = {}
+        self._key_families: dict[str, tuple[Family, int | None] | None] = {}
         self._checks: list[Plausibility] = []
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
@@ -250,11 +250,11 @@ class Endpoint:
     def _family(self, key: str) -> tuple[Family, int | None] | None:
         """The key family of ``key`` and its herder id (remembered per key)."""
         try:
-            return self._families[key]
+            return self._key_families[key]
         except KeyError:
             family = self.keys.family(key)
-            if len(self._families) < 4096:
-                self._families[key] = family
+            if len(self._key_families) < 4096:
+                self._key_families[key] = family
             return family
 
     def reject(self, key: str, exc: DecodeError) -> None:

@@ -128,17 +128,19 @@ def test_lockstep_a_tick_far_ahead_is_implausible_and_the_next_genuine_one_passe
     assert g(K.world_tick, tick(500)) is None  # the genuine tick after the forgery
 
 
-def test_lockstep_the_world_passes_an_uncommanded_step_only_by_waiting_for_it() -> None:
+def test_lockstep_the_world_is_not_past_this_herders_commands_while_it_waits_for_them() -> None:
     g, a = guard("lockstep")
     assert g(K.world_tick, tick(0)) is None
     a.next_k = R
     slack = 2 * R + 2
-    assert g(K.world_tick, tick(R + 1 + slack)) is None  # one timeout's worth of margin at once
+    assert g(K.world_tick, tick(R + 1 + slack)) is None  # the margin
     a.next_k = R + 1 + slack + R
-    a.clock.advance(0.01)
+    a.clock.advance(0.4)
     assert reason(g(K.world_tick, tick(a.next_k + 1 + slack + 5))) == "implausible"
-    a.clock.advance(10 * 0.5)  # ten command timeouts of 0.5 s: ten more steps the world may have passed
-    assert g(K.world_tick, tick(a.next_k + 1 + slack + 5)) is None
+    a.clock.advance(
+        0.2
+    )  # silent for longer than a command timeout: the world may have dropped it, and gone on
+    assert g(K.world_tick, tick(2500)) is None
 
 
 def test_realtime_the_world_steps_with_the_clock() -> None:
@@ -151,10 +153,12 @@ def test_realtime_the_world_steps_with_the_clock() -> None:
 
 
 def test_ticks_that_stay_ahead_are_taken_after_a_while_a_single_forgery_never() -> None:
-    """A herder the world went on without (frozen, cut off) resynchronises; one forgery is only rejected."""
-    g, a = guard("lockstep")
+    """Realtime, a herder whose ticks come later than the latency margin resynchronises; one forgery is only
+    rejected."""
+    g, a = guard("realtime")
     assert g(K.world_tick, tick(0)) is None
-    a.next_k = R
+    assert reason(g(K.world_tick, tick(2990))) == "implausible"
+    assert g(K.world_tick, tick(1)) is None  # the next genuine tick: the streak is over
     k = 2000
     for _ in range(20):  # 1.9 s of ticks all far ahead
         assert reason(g(K.world_tick, tick(k))) == "implausible"
@@ -247,11 +251,12 @@ def test_a_world_roster_without_this_herder_lifts_the_lockstep_bound_until_one_n
 
     g, a = guard("lockstep")
     assert g(K.world_tick, tick(0)) is None
-    assert reason(g(K.world_roster, Roster(run="r", k=2000, live=[1, 2]))) == "implausible"  # beyond reach
-    assert g(K.world_roster, Roster(run="r", k=5, live=[1, 2])) is None
+    assert reason(g(K.world_roster, Roster(run="r", k=2000, live=[0, 1, 2]))) == "implausible"  # beyond reach
+    assert g(K.world_roster, Roster(run="r", k=2000, live=[1, 2])) is None  # a run that went on without us
     assert g(K.world_tick, tick(2000)) is None
-    assert g(K.world_roster, Roster(run="r", k=2000, live=[0, 1, 2])) is None
-    a.next_k = 2010
+    a.next_k = 10  # (it has not caught up yet)
+    assert g(K.world_roster, Roster(run="r", k=2500, live=[0, 1, 2])) is None  # taken back at step 2500
+    assert g(K.world_tick, tick(2500)) is None  # ... though this herder's own frontier is far behind
     assert reason(g(K.world_tick, tick(2900))) == "implausible"
 
 

@@ -70,17 +70,27 @@ def test_a_herder_certificate_publishes_only_its_own_keys(
     to_herder = [herder0.subscribe(K.world_tick), herder0.subscribe(K.herder_meas(0))]
     to_herder += [herder0.subscribe(K.herders("info")), herder0.subscribe(K.ctl_all)]
     with session(certs, "herder-1", endpoint, mode) as h1:
-        sentinel = K.herder_status(1)
-        assert h1.wait_matching(sentinel, 10.0) and h1.wait_matching(K.herder_info(1), 10.0)
+        # first, until both have heard herder 1 on its own key: every route is in place
+        world_info, herder_info = to_world[0], to_herder[2]
+        deadline = time.monotonic() + 10.0
+        heard = {"world": False, "herder": False}
+        while not all(heard.values()) and time.monotonic() < deadline:
+            h1.publish(K.herder_info(1), b"probe", block=True)
+            time.sleep(0.05)
+            heard["world"] |= bool(world_info.drain())
+            heard["herder"] |= bool(herder_info.drain())
+        assert all(heard.values()), heard
+        time.sleep(0.2)
+        for sub in to_world + to_herder:
+            sub.drain()
         forged = [K.herder_info(3), K.herder_cmd(3), K.ctl_stop, K.ctl_start, K.world_tick, K.herder_meas(0)]
         for key in forged:
             h1.publish(key, b"forged", block=True)
-        h1.publish(K.herder_info(1), b"own", block=True)
-        h1.publish(sentinel, b"last", block=True)
-        got = until(to_world[2], sentinel)
-        assert [k for k, _ in got] == [sentinel]
+        h1.publish(K.herder_info(1), b"own", block=True)  # after the forgeries, on the same links
+        got = until(world_info, K.herder_info(1)) + until(herder_info, K.herder_info(1))
+        assert [p for _, p in got] == [b"own", b"own"], got
         delivered = [item for sub in to_world + to_herder for item in sub.drain()]
-        assert all(p == b"own" for _, p in delivered) and len(delivered) == 2, delivered  # world + herder 0
+        assert delivered == [], delivered
         assert h1.routers() or h1.peers()  # it was connected all along: refused message by message
 
 

@@ -83,7 +83,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--out", type=Path, default=Path("runs/faults-table.json"))
+    ap.add_argument("--table", type=Path, help="only print the table of a JSON file this script wrote")
     args = ap.parse_args()
+    if args.table is not None:
+        saved = json.loads(args.table.read_text(encoding="utf-8"))
+        print_table(saved, len(saved[0]["runs"]))
+        return
     table = []
     for name, protocol, sets in ROWS:
         print(f"{name} ({protocol}) ", end="", file=sys.stderr, flush=True)
@@ -93,15 +98,19 @@ def main() -> None:
         table.append(row)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(table, indent=2) + "\n", encoding="utf-8")
-    n = args.seeds
+    print_table(table, args.seeds)
+
+
+def print_table(table: list[dict[str, Any]], n: int) -> None:
     print(
         f"| row | protocol | herding success (of {n}) | median final max error | steady evader RMSE | ANEES | rounds to re-converge |"
     )
     print("|---|---|---|---|---|---|---|")
     for r in table:
         back = r["reconverge_rounds_max"]
+        name = r["row"].replace("|", "\\|")
         print(
-            f"| {r['row']} | {r['protocol']} | {r['success']} | {r['final_error_max_m_median']:.3f} m"
+            f"| {name} | {r['protocol']} | {r['success']} | {r['final_error_max_m_median']:.3f} m"
             f" | {r['rmse_steady_m_median']:.3f} m | {r['anees_median']:.1f} | {'—' if back is None else back} |"
         )
 

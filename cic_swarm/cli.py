@@ -494,7 +494,7 @@ def certs(
     run: Annotated[
         str | None, typer.Option("--run", help="The run id the access control is for (default: any run).")
     ] = None,
-    days: Annotated[float, typer.Option("--days", help="Validity of the certificates, in days.")] = 30.0,
+    days: Annotated[float, typer.Option("--days", help="How long the certificates are valid [d].")] = 30.0,
     force: Annotated[
         bool, typer.Option("--force", help="Replace certificates already in DIRECTORY.")
     ] = False,

@@ -87,7 +87,7 @@ def test_every_option_has_help_and_every_float_option_its_unit() -> None:
     for command, param, base, opt in options:
         assert opt.help, f"{command} --{param}: no help"
         if base is float or base == float | None:
-            assert re.search(r"\[(s|m|m/s|MiB|ms|×)\]", opt.help), (  # × : a dimensionless ratio
+            assert re.search(r"\[(s|m|m/s|MiB|ms|d|×)\]", opt.help), (  # × : a dimensionless ratio
                 f"{command} --{param}: no unit in {opt.help!r}"
             )
 

@@ -287,6 +287,10 @@ class World:
     def _on_stop(self, stop: Stop) -> None:
         if stop.reason == "done":
             return  # our own
+        # a stop mid-run (an operator's, or one that only access control can refuse: runtime/authority.py)
+        # still leaves the summary of what was run, marked incomplete
+        self.events.append({"t": float(self.plant.t), "event": "stopped", "reason": stop.reason[:200]})
+        self.write_partial()
         raise RunError(
             f"world: stopped ({stop.reason})"
             if self.policy

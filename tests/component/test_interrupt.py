@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cic_swarm.scenario import load_scenario
+from cic_swarm.scenario import load_scenario, loads_scenario
 from cic_swarm.sim import RunInterrupted, run_sim
+from tests.component.test_lockstep_memory import short
 
 SETS = ["duration_s=4", "checkpoints_s=[1.0, 3.0]"]
 
@@ -58,3 +59,28 @@ def test_an_interrupt_at_the_first_step_summarises_that_step() -> None:
         run_sim(sc, progress=stop_at_once)
     r = ei.value.result
     assert r is not None and r.upto == 0 and r.summary["sim_time_s"] == 0.0
+
+
+def test_a_stop_mid_run_leaves_the_partial_summary(tmp_path: Path) -> None:
+    """A ctl/stop from anyone but the world (an operator's — or a forged one, which only access control can
+    refuse) ends the run with a RunError, and the summary of what was run is written, marked incomplete."""
+    from cic_swarm.errors import RunError
+    from cic_swarm.sim import SIM_RUN, build_swarm
+    from cic_swarm.transport.messages import Stop
+    from cic_swarm.world.main import World, WorldConfig
+
+    sc = loads_scenario(short("paper-cic-5x5-inverse", 3.0), "stop")
+    cfg = WorldConfig(run=SIM_RUN, scenario_toml="", autostart=True, out_dir=str(tmp_path))
+    swarm = build_swarm(sc, world_config=cfg)
+    operator = swarm.network.bus("operator")
+
+    def stop_at_one_second(world: World) -> None:
+        if world.plant.k == 100:
+            operator.publish(world.keys.ctl_stop, Stop(run=SIM_RUN, reason="operator: enough").encode())
+
+    swarm.world.step_hook = stop_at_one_second
+    with pytest.raises(RunError, match="stopped"):
+        swarm.run()
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["complete"] is False and 1.0 <= s["sim_time_s"] < 1.2
+    assert [e["reason"] for e in s["events"] if e["event"] == "stopped"] == ["operator: enough"]

@@ -60,11 +60,22 @@ def namespaces() -> Iterator[tuple[str, str]]:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=10)
 
 
-def test_herders_split_over_two_hosts_match_single_host(tmp_path: Path, namespaces: tuple[str, str]) -> None:
+@pytest.mark.parametrize("tls", [False, True], ids=["tcp", "mtls"])
+def test_herders_split_over_two_hosts_match_single_host(
+    tmp_path: Path, namespaces: tuple[str, str], tls: bool
+) -> None:
+    """Also with mutual TLS and access control (issue 10): certificates made by `cic-swarm certs`, every
+    process on tls/ endpoints with --tls; the result is the same."""
     ns_a, ns_b = namespaces
     scenario = write_short(tmp_path, "paper-cic-5x5-inverse", 4.0)
     out = tmp_path / "multi"
-    router = f"tcp/{ADDR_A}:7447"
+    proto = "tls" if tls else "tcp"
+    router = f"{proto}/{ADDR_A}:7447"
+    secure: list[str] = []
+    if tls:
+        certs = tmp_path / "certs"
+        subprocess.run([*CLI, "certs", str(certs), "--herders", "5", "--run", "mh"], check=True, timeout=60)
+        secure = ["--tls", str(certs)]
     procs: list[subprocess.Popen[bytes]] = []
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -77,7 +88,7 @@ def test_herders_split_over_two_hosts_match_single_host(tmp_path: Path, namespac
         return p
 
     try:
-        start(ns_a, "router", ["router", "--listen", router])
+        start(ns_a, "router", ["router", "--listen", router, *secure])
         world = start(
             ns_a,
             "world",
@@ -89,12 +100,13 @@ def test_herders_split_over_two_hosts_match_single_host(tmp_path: Path, namespac
                 "--connect",
                 router,
                 "--listen",
-                f"tcp/{ADDR_A}:0",
+                f"{proto}/{ADDR_A}:0",
                 "--autostart",
                 "--out",
                 str(out),
                 "--start-timeout",
                 "60",
+                *secure,
             ],
         )
         for i in range(5):
@@ -111,9 +123,10 @@ def test_herders_split_over_two_hosts_match_single_host(tmp_path: Path, namespac
                     "--connect",
                     router,
                     "--listen",
-                    f"tcp/{addr}:0",
+                    f"{proto}/{addr}:0",
                     "--join-timeout",
                     "60",
+                    *secure,
                 ],
             )
         code = world.wait(180)

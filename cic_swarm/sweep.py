@@ -203,9 +203,20 @@ def write_runs(out_dir: Path, rows: list[dict[str, Any]], params: Sequence[str])
 
     ordered = sorted(rows, key=lambda r: (json.dumps([r.get(p) for p in params]), r["seed"]))
     cols = [*params, "seed", *RESULT_COLUMNS]
-    table = pa.Table.from_pylist([{c: r.get(c) for c in cols} for r in ordered])
+    columns = {}
+    for c in cols:
+        values = [r.get(c) for r in ordered]
+        arr = pa.array(values)
+        if pa.types.is_list(arr.type) and pa.types.is_null(arr.type.value_type):
+            arr = pa.array(values, type=pa.list_(pa.float64()))  # only empty lists (e.g. checkpoints_s=[])
+        columns[c] = arr
+    table = pa.table(columns)
     pq.write_table(table, out_dir / f".{RUNS_FILE}.tmp")
-    pcsv.write_csv(table, out_dir / ".runs.csv.tmp")
+    flat = {  # CSV has no list type: a list-valued parameter (a position, checkpoints) as its JSON text
+        c: pa.array([json.dumps(v) for v in a.to_pylist()]) if pa.types.is_list(a.type) else a
+        for c, a in columns.items()
+    }
+    pcsv.write_csv(pa.table(flat), out_dir / ".runs.csv.tmp")
     for name in (RUNS_FILE, "runs.csv"):
         (out_dir / f".{name}.tmp").replace(out_dir / name)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -101,3 +102,12 @@ def test_summary_per_combination() -> None:
     assert (s1["runs"], s1["successes"], s1["success_rate"]) == (4, 3, 0.75)
     assert s1["final_error_max_m"] == {"q25": 0.75, "median": 1.5, "q75": 2.25}
     assert (s2["runs"], s2["errors"], s2["success_rate"]) == (1, 1, None)
+
+
+def test_a_sweep_value_that_is_an_empty_list_is_written_and_read_back(tmp_path: Path) -> None:
+    from cic_swarm.sweep import read_runs, write_runs
+
+    rows = [{"checkpoints_s": [], "seed": s, "success": True} for s in (1, 0)]
+    write_runs(tmp_path, rows, ["checkpoints_s"])
+    back = read_runs(tmp_path)
+    assert [(r["checkpoints_s"], r["seed"]) for r in back] == [([], 0), ([], 1)]

@@ -24,6 +24,7 @@ from typing import Any, TypeVar
 import numpy as np
 import tomli_w
 
+from cic_swarm.core.backend import BACKENDS, CoreBackend, core_backend
 from cic_swarm.core.control import ICGains, References
 from cic_swarm.core.faults import FAMILIES, FAULT_KINDS, FaultSpec, NetworkSpec
 from cic_swarm.core.herding import CentroidIC, Controller, ExactCentroidIC, Goal, IndividualIC
@@ -138,6 +139,8 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = ()
     bars: BarsSpec = field(default_factory=BarsSpec)
     source: str = "<memory>"
+    core: str = "fast"
+    """``[core] backend``: the per-step core, ``fast`` (compiled) or ``reference`` (numpy; same results)."""
 
     @property
     def M(self) -> int:
@@ -165,6 +168,10 @@ class Scenario:
             v_max=self.v_max,
             cohesion=self.cohesion,
         )
+
+    def core_backend(self) -> CoreBackend:
+        """The :class:`~cic_swarm.core.backend.CoreBackend` named by ``[core] backend``."""
+        return core_backend(self.core)
 
     def gains(self) -> ICGains:
         c = self.control
@@ -200,14 +207,15 @@ class Scenario:
         """A fresh controller (with its own goal state) as this scenario prescribes."""
         h = self.herd
         goal = self.make_goal()
+        core = self.core_backend()
         if h.control == "individual":
-            return IndividualIC(self.herd_model(), self.gains(), goal)
+            return IndividualIC(self.herd_model(), self.gains(), goal, core)
         if h.control == "centroid":
             cm = HerdModel.uniform(
                 1, "inverse", theta=h.theta, saturation=self.control.saturation, v_max=self.v_max
             )
-            return CentroidIC(cm, self.gains(), goal)
-        return ExactCentroidIC(self.herd_model(), self.gains(), goal)
+            return CentroidIC(cm, self.gains(), goal, core)
+        return ExactCentroidIC(self.herd_model(), self.gains(), goal, core)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -483,6 +491,7 @@ def parse_scenario(
     no_faults: tuple[FaultSpec, ...] = ()
     faults = _collecting(p, lambda: _faults(top, len(herders), duration), no_faults)
     bars = _collecting(p, lambda: _bars(top, duration, evs), BarsSpec())
+    core = _collecting(p, lambda: _core(top), "fast")
     top.done()
     if p.items:
         raise p.error(_override_tag(overrides))
@@ -504,6 +513,7 @@ def parse_scenario(
         faults=faults,
         bars=bars,
         source=source,
+        core=core,
     )
     _validate_scenario(s)
     return s
@@ -736,6 +746,16 @@ def _groups(ft: _Reader, n_herders: int) -> tuple[tuple[int, ...], ...]:
     if sorted(seen) != list(range(n_herders)) and not ft.failed("groups"):
         ft.report("groups", f"must list every herder 0 … {n_herders - 1} exactly once, got {raw}")
     return tuple(tuple(g) for g in raw)
+
+
+def _core(top: _Reader) -> str:
+    """The ``[core]`` table: ``backend`` = ``fast`` (default) or ``reference`` (the numpy oracle)."""
+    ct = top.table("core")
+    if ct is None:
+        return "fast"
+    backend = ct.string("backend", "fast", choices=BACKENDS)
+    ct.done()
+    return backend
 
 
 def _bars(top: _Reader, duration: float, evaders: list[EvaderSpec]) -> BarsSpec:

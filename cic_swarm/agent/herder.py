@@ -23,12 +23,11 @@ from cic_swarm.core.estimator import (
     initial_estimate,
     make_info_pair,
     neighbours,
-    predict,
     stack,
 )
 from cic_swarm.core.fusion import FusionResult
 from cic_swarm.core.herding import IndividualIC
-from cic_swarm.core.kalman import InfoPair, codkf_update
+from cic_swarm.core.kalman import InfoPair
 from cic_swarm.core.models import Array
 from cic_swarm.errors import ConfigError
 from cic_swarm.metrics import FusionRecord
@@ -105,6 +104,7 @@ class HerderCore:
         self.i = i
         self.M, self.N = scenario.M, scenario.N
         self.dt = scenario.dt_s
+        self.core = scenario.core_backend()  # the per-step core ([core] backend), also the controller's
         self.controller = scenario.make_controller()
         self.team = team if scenario.estimation is None else None
         self.problems = problems
@@ -189,7 +189,7 @@ class HerderCore:
         if self.problems is not None and len(ids) > 1:
             self.problems.append(np.stack([pairs[j].S for j in ids]))
         t0 = self.clock()
-        xi, P, res = codkf_update(
+        xi, P, res = self.core.codkf_update(
             [pairs[j] for j in ids],
             objective=self.cfg.fusion,  # type: ignore[arg-type]
             solver=self.cfg.solver,  # type: ignore[arg-type]
@@ -252,7 +252,7 @@ class HerderCore:
             x_hat, u_hat = self.est.split(self.M)
             ctl = self.controller
             rows = ic_jacobian_fd(lambda x, u: ctl.velocities(x, u, t), x_hat, u_hat)
-        self.est = predict(self.est, f, J_fx, J_fu, udot, self.scenario.dt_s, self.cfg.Q, rows)
+        self.est = self.core.predict(self.est, f, J_fx, J_fu, udot, self.scenario.dt_s, self.cfg.Q, rows)
         self._last = None
 
     def plan(

@@ -11,6 +11,9 @@ Controllers (all return ``(N, 2)`` herder velocities, clipped to v_max):
 - :class:`CentroidIC` — the paper's massive-herd controller: each (sub-)centroid is treated as one inverse evader.
 - :class:`ExactCentroidIC` — beyond the paper: the true centroid velocity ċ = A f(x, u), Jacobians by the chain
   rule (removes the steady offset of the centroid model).
+
+Each controller evaluates the model and the law through an injected :class:`~cic_swarm.core.backend.CoreBackend`
+(``core``; the numpy reference unless given — a scenario injects its ``[core] backend``).
 """
 
 from __future__ import annotations
@@ -22,15 +25,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from cic_swarm.core.control import (
-    ICGains,
-    References,
-    averaging_matrix,
-    ic_law,
-    ic_law_from_jacobians,
-    ic_output_law,
-)
-from cic_swarm.core.models import Array, HerdModel, evader_jacobians
+from cic_swarm.core.backend import CoreBackend, ReferenceCore
+from cic_swarm.core.control import ICGains, References, averaging_matrix, ic_output_law
+from cic_swarm.core.models import Array, HerdModel
 
 
 def split_groups(x: Array, subgoals: Array) -> NDArray[np.int_]:
@@ -130,6 +127,7 @@ class IndividualIC:
     model: HerdModel
     gains: ICGains
     goal: Goal
+    core: CoreBackend = field(default_factory=ReferenceCore)
 
     def velocities(self, x: Array, u: Array, t: float) -> Array:
         return self.velocities_and_jacobians(x, u, t)[0]
@@ -137,8 +135,8 @@ class IndividualIC:
     def velocities_and_jacobians(self, x: Array, u: Array, t: float) -> tuple[Array, Array, Array, Array]:
         """u̇ (N, 2) and the model's f (2M,), ∂f/∂x, ∂f/∂u at (x, u) — shared with the estimator's prediction."""
         _, x_ref, xd, xdd = self.goal.outputs(x, t)
-        f, J_fx, J_u = evader_jacobians(self.model, x, u)
-        udot = ic_law_from_jacobians(
+        f, J_fx, J_u = self.core.evader_jacobians(self.model, x, u)
+        udot = self.core.ic_law_from_jacobians(
             f, J_fx, J_u, self.gains, x, x_ref, xd, xdd if self.gains.feedforward else None
         )
         return udot, f, J_fx, J_u
@@ -151,6 +149,7 @@ class CentroidIC:
     centroid_model: HerdModel  # one inverse evader (θ_c, saturation as the plant)
     gains: ICGains
     goal: Goal
+    core: CoreBackend = field(default_factory=ReferenceCore)
     # G centroids after the split: G copies of centroid_model, built once
     _repeated: dict[int, HerdModel] = field(default_factory=dict, init=False, repr=False, compare=False)
 
@@ -161,7 +160,8 @@ class CentroidIC:
         model = self.centroid_model if G == 1 else self._repeated.get(G)
         if model is None:
             model = self._repeated[G] = _repeat(self.centroid_model, G)
-        return ic_law(model, self.gains, y, u, ref, yd)
+        f, J_fx, J_u = self.core.evader_jacobians(model, y, u)  # (control.ic_law through the backend)
+        return self.core.ic_law_from_jacobians(f, J_fx, J_u, self.gains, y, ref, yd)
 
 
 @dataclass
@@ -171,13 +171,14 @@ class ExactCentroidIC:
     model: HerdModel  # the full evader model (as the plant, or the controller's belief of it)
     gains: ICGains
     goal: Goal
+    core: CoreBackend = field(default_factory=ReferenceCore)
 
     def velocities(self, x: Array, u: Array, t: float) -> Array:
         self.goal.update(x, t)
         y, ref, yd, _ = self.goal.outputs(x, t)
         G = y.shape[0]
         A = averaging_matrix(self.goal.group_of(x.shape[0]), G)
-        f, J_fx, J_u = evader_jacobians(self.model, x, u)
+        f, J_fx, J_u = self.core.evader_jacobians(self.model, x, u)
         Jx_y = A @ J_fx + self.gains.F1 * A
         return ic_output_law(
             A @ f, Jx_y, A @ J_u, f, y.reshape(-1), ref.reshape(-1), yd.reshape(-1), self.gains

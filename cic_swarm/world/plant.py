@@ -8,9 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from cic_swarm.core.control import clip_speeds
 from cic_swarm.core.estimator import MeasurementModel
-from cic_swarm.core.models import Array, evader_velocity
+from cic_swarm.core.models import Array
 from cic_swarm.scenario import Scenario
 
 NOISE_STREAM = 2
@@ -23,6 +22,7 @@ class Plant:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.model = scenario.herd_model()
+        self.core = scenario.core_backend()  # the per-step core ([core] backend)
         self.dt = scenario.dt_s
         self.v_max = scenario.v_max
         self.x: Array = scenario.x0()
@@ -55,9 +55,9 @@ class Plant:
         """x ← x + T f(x, u); u ← u + T clip(u̇); k ← k + 1. ``udot`` is (N, 2), clipped here to v_max."""
         if udot.shape != self.u.shape:
             raise ValueError(f"udot has shape {udot.shape}, expected {self.u.shape}")
-        f = evader_velocity(self.model, self.x, self.u)
+        f = self.core.evader_velocity(self.model, self.x, self.u)
         self.x = self.x + self.dt * f
-        self.u = self.u + self.dt * clip_speeds(udot, self.v_max)
+        self.u = self.u + self.dt * self.core.clip_speeds(udot, self.v_max)
         self.k += 1
 
     def min_distance(self) -> float:

@@ -267,11 +267,14 @@ CORE_MAY_IMPORT = frozenset(
         "numbers",
         "operator",
         "typing",
-        # the numerics (cvxpy/clarabel: the reference fusion solver, imported lazily)
+        "weakref",  # the fast backend's cache of compiled herds, keyed by the model
+        # the numerics (cvxpy/clarabel: the reference fusion solver, imported lazily; numba: the compiled
+        # kernels of the fast backend, cached on disk by numba itself)
         "numpy",
         "scipy",
         "cvxpy",
         "clarabel",
+        "numba",
     }
 )
 # import_module for the lazy cvxpy (its argument is checked as an import); not importlib.resources (files)

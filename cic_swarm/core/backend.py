@@ -1,0 +1,363 @@
+"""Two implementations of the per-step core, one interface: the numpy reference and the compiled fast path.
+
+Every control step a herder evaluates the evader Jacobians, the IC law and the covariance prediction on
+10×10–20×20 arrays; in numpy each of those is a chain of calls whose cost is almost all per-call overhead.
+:class:`FastCore` runs each of them as one compiled kernel (:mod:`cic_swarm.core.kernels`, numba);
+:class:`ReferenceCore` calls today's numpy functions, which stay the oracle the tests compare against (to
+1e-12) and the baseline ``cic-swarm bench`` times in the same run.
+
+The implementation is chosen by name (a scenario's ``[core] backend``, see :data:`BACKENDS`) and injected into
+the controllers, the herder and the plant — never a global, so one process can run both side by side.
+
+:class:`FastCore` compiles the herds it knows (every evader ``inverse`` or ``exponential``, with or without
+cohesion and saturation); a herd with another registered model, or the ``full_jacobian`` linearisation, runs
+on the reference functions (the same results by construction).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from cic_swarm.core import control, estimator, kalman, models
+from cic_swarm.core.errors import ConfigError
+from cic_swarm.core.estimator import EstimateState
+from cic_swarm.core.fusion import FusionResult
+from cic_swarm.core.kalman import FloatArray, InfoPair
+from cic_swarm.core.models import Array, ExponentialModel, HerdModel, InverseModel
+
+__all__ = ["BACKENDS", "CoreBackend", "FastCore", "PackedHerd", "ReferenceCore", "core_backend"]
+
+
+class CoreBackend(Protocol):
+    """The per-step core a controller, a herder and the plant call (numpydoc of each: the reference function).
+
+    Implementations must agree with :class:`ReferenceCore` to round-off (tests: 1e-12 relative).
+    """
+
+    @property
+    def name(self) -> str:
+        """``"fast"`` or ``"reference"`` (a scenario's ``[core] backend``)."""
+        ...
+
+    def evader_velocity(self, model: HerdModel, x: Array, u: Array) -> Array:
+        """f (M, 2): :func:`cic_swarm.core.models.evader_velocity`."""
+        ...
+
+    def evader_jacobians(self, model: HerdModel, x: Array, u: Array) -> tuple[Array, Array, Array]:
+        """f (2M,), ∂f/∂x (2M, 2M), ∂f/∂u (2M, 2N): :func:`cic_swarm.core.models.evader_jacobians`."""
+        ...
+
+    def clip_speeds(self, udot: Array, v_max: float) -> Array:
+        """(N, 2) rows clipped to v_max: :func:`cic_swarm.core.control.clip_speeds`."""
+        ...
+
+    def ic_law_from_jacobians(
+        self,
+        f: Array,
+        J_fx: Array,
+        J_u: Array,
+        gains: control.ICGains,
+        x: Array,
+        x_ref: Array,
+        xdot_ref: Array,
+        xddot_ref: Array | None = None,
+    ) -> Array:
+        """u̇ (N, 2): :func:`cic_swarm.core.control.ic_law_from_jacobians`."""
+        ...
+
+    def predict(
+        self,
+        est: EstimateState,
+        f: Array,
+        J_fx: Array,
+        J_fu: Array,
+        udot: Array,
+        dt: float,
+        Q: float,
+        J_u_rows: tuple[Array, Array] | None = None,
+    ) -> EstimateState:
+        """(ξ̄, P̄): :func:`cic_swarm.core.estimator.predict`."""
+        ...
+
+    def codkf_update(
+        self,
+        pairs: Sequence[InfoPair],
+        objective: kalman.FusionObjective = "trace_cov",
+        solver: kalman.FusionSolver = "fast",
+        lam0: FloatArray | None = None,
+        ids: Sequence[int] | None = None,
+        *,
+        validate: bool = True,
+    ) -> tuple[FloatArray, FloatArray, FusionResult]:
+        """(ξ̂, P̂, fusion): :func:`cic_swarm.core.kalman.codkf_update`."""
+        ...
+
+
+@dataclass(frozen=True)
+class ReferenceCore:
+    """Today's numpy functions, unchanged: the oracle and the benchmarks' baseline."""
+
+    name: str = "reference"
+
+    def evader_velocity(self, model: HerdModel, x: Array, u: Array) -> Array:
+        return models.evader_velocity(model, x, u)
+
+    def evader_jacobians(self, model: HerdModel, x: Array, u: Array) -> tuple[Array, Array, Array]:
+        return models.evader_jacobians(model, x, u)
+
+    def clip_speeds(self, udot: Array, v_max: float) -> Array:
+        return control.clip_speeds(udot, v_max)
+
+    def ic_law_from_jacobians(
+        self,
+        f: Array,
+        J_fx: Array,
+        J_u: Array,
+        gains: control.ICGains,
+        x: Array,
+        x_ref: Array,
+        xdot_ref: Array,
+        xddot_ref: Array | None = None,
+    ) -> Array:
+        return control.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xdot_ref, xddot_ref)
+
+    def predict(
+        self,
+        est: EstimateState,
+        f: Array,
+        J_fx: Array,
+        J_fu: Array,
+        udot: Array,
+        dt: float,
+        Q: float,
+        J_u_rows: tuple[Array, Array] | None = None,
+    ) -> EstimateState:
+        return estimator.predict(est, f, J_fx, J_fu, udot, dt, Q, J_u_rows)
+
+    def codkf_update(
+        self,
+        pairs: Sequence[InfoPair],
+        objective: kalman.FusionObjective = "trace_cov",
+        solver: kalman.FusionSolver = "fast",
+        lam0: FloatArray | None = None,
+        ids: Sequence[int] | None = None,
+        *,
+        validate: bool = True,
+    ) -> tuple[FloatArray, FloatArray, FusionResult]:
+        return kalman.codkf_update(pairs, objective, solver, lam0, ids, validate=validate)
+
+
+@dataclass(frozen=True)
+class PackedHerd:
+    """A :class:`HerdModel` as the compiled kernels take it: per evader j a model code and its parameters.
+
+    ``kind`` (M,) int64: :data:`~cic_swarm.core.kernels.INVERSE` or ``EXPONENTIAL``; ``theta``, ``beta``,
+    ``tau2`` = τ², ``sigma2`` = σ² (M,) (unused ones 0); ``sat_a`` = v_max/√2 (0 without saturation); the
+    cohesion as ``has_cohesion``, ``c``, ``c_r``, ``c_a``.
+    """
+
+    kind: np.ndarray
+    theta: np.ndarray
+    beta: np.ndarray
+    tau2: np.ndarray
+    sigma2: np.ndarray
+    sat_a: float
+    has_cohesion: bool
+    c: float
+    c_r: float
+    c_a: float
+
+    @classmethod
+    def of(cls, model: HerdModel) -> PackedHerd | None:
+        """The packed herd, or None if a group's model has no kernel (then the reference functions run)."""
+        M = model.M
+        kind = np.zeros(M, dtype=np.int64)
+        theta, beta, tau2, sigma2 = (np.zeros(M) for _ in range(4))
+        for m, idx in model.groups():
+            if type(m) is InverseModel:
+                kind[idx], theta[idx] = 0, m.theta
+            elif type(m) is ExponentialModel:
+                kind[idx], theta[idx], beta[idx] = 1, m.theta, m.beta
+                tau2[idx], sigma2[idx] = m.tau**2, m.sigma**2
+            else:
+                return None
+        coh = model.cohesion
+        return cls(
+            kind,
+            theta,
+            beta,
+            tau2,
+            sigma2,
+            model.v_max / math.sqrt(2.0) if model.saturation else 0.0,
+            coh is not None,
+            0.0 if coh is None else coh.c,
+            0.0 if coh is None else coh.c_r,
+            0.0 if coh is None else coh.c_a,
+        )
+
+    def args(self) -> tuple[Any, ...]:
+        """The kernels' herd arguments, in their order."""
+        return (
+            self.kind,
+            self.theta,
+            self.beta,
+            self.tau2,
+            self.sigma2,
+            self.sat_a,
+            self.has_cohesion,
+            self.c,
+            self.c_r,
+            self.c_a,
+        )
+
+
+class FastCore:
+    """The compiled per-step core (:mod:`cic_swarm.core.kernels`); the reference for what it cannot compile.
+
+    The first use imports numba and loads (or, on a fresh install, compiles) the kernels.
+    """
+
+    name = "fast"
+
+    def __init__(self) -> None:
+        from cic_swarm.core import kernels  # lazy: the reference path never imports numba
+
+        self._k = kernels
+        self._ref = ReferenceCore()
+        self._packed: weakref.WeakKeyDictionary[HerdModel, tuple[tuple[Any, ...] | None]] = (
+            weakref.WeakKeyDictionary()
+        )
+
+    def __repr__(self) -> str:
+        return "FastCore()"
+
+    def _herd(self, model: HerdModel) -> tuple[Any, ...] | None:
+        entry = self._packed.get(model)
+        if entry is None:
+            packed = PackedHerd.of(model)
+            entry = self._packed[model] = (None if packed is None else packed.args(),)
+        return entry[0]
+
+    def evader_velocity(self, model: HerdModel, x: Array, u: Array) -> Array:
+        herd = self._herd(model)
+        if herd is None:
+            return self._ref.evader_velocity(model, x, u)
+        out: Array = _call(self._k.herd_velocity, x, u, *herd)
+        return out
+
+    def evader_jacobians(self, model: HerdModel, x: Array, u: Array) -> tuple[Array, Array, Array]:
+        herd = self._herd(model)
+        if herd is None:
+            return self._ref.evader_jacobians(model, x, u)
+        out: tuple[Array, Array, Array] = _call(self._k.herd_linearise, x, u, *herd)
+        return out
+
+    def clip_speeds(self, udot: Array, v_max: float) -> Array:
+        out: Array = _call(self._k.clip_speeds, udot, float(v_max))
+        return out
+
+    def ic_law_from_jacobians(
+        self,
+        f: Array,
+        J_fx: Array,
+        J_u: Array,
+        gains: control.ICGains,
+        x: Array,
+        x_ref: Array,
+        xdot_ref: Array,
+        xddot_ref: Array | None = None,
+    ) -> Array:
+        ydot = xdot_ref.reshape(-1)
+        ff = f  # (unused without the feed-forward)
+        if gains.feedforward:
+            ff = gains.F1 * ydot + (xddot_ref.reshape(-1) if xddot_ref is not None else 0.0)
+        udot, ok = _call(
+            self._k.ic_law,
+            f,
+            J_fx,
+            J_u,
+            x,
+            x_ref,
+            ydot,
+            ff,
+            gains.feedforward,
+            gains.F1,
+            gains.F2,
+            gains.damping,
+            gains.v_max,
+        )
+        if not ok:  # J_u J_uᵀ + λ I not numerically PD: the reference, with its LU fallback
+            return self._ref.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xdot_ref, xddot_ref)
+        out: Array = udot
+        return out
+
+    def predict(
+        self,
+        est: EstimateState,
+        f: Array,
+        J_fx: Array,
+        J_fu: Array,
+        udot: Array,
+        dt: float,
+        Q: float,
+        J_u_rows: tuple[Array, Array] | None = None,
+    ) -> EstimateState:
+        if J_u_rows is not None:  # the full_jacobian variant (for study): the reference
+            return self._ref.predict(est, f, J_fx, J_fu, udot, dt, Q, J_u_rows)
+        xi, P, finite = _call(
+            self._k.predict_known_input, est.xi, est.P, f, udot, J_fx, J_fu, float(dt), float(Q)
+        )
+        if not finite:  # the reference raises the error that names what is not finite
+            return self._ref.predict(est, f, J_fx, J_fu, udot, dt, Q)
+        return EstimateState(xi, P)
+
+    def codkf_update(
+        self,
+        pairs: Sequence[InfoPair],
+        objective: kalman.FusionObjective = "trace_cov",
+        solver: kalman.FusionSolver = "fast",
+        lam0: FloatArray | None = None,
+        ids: Sequence[int] | None = None,
+        *,
+        validate: bool = True,
+    ) -> tuple[FloatArray, FloatArray, FusionResult]:
+        return kalman.codkf_update(pairs, objective, solver, lam0, ids, validate=validate)
+
+
+def _call(kernel: Any, *args: Any) -> Any:
+    """``kernel(*args)``; arrays that its signature does not take as they are (a non-contiguous view, another
+    dtype) are made C-contiguous float64 first — a copy only on that slow path."""
+    try:
+        return kernel(*args)
+    except TypeError:  # numba: "No matching definition for argument type(s) ..."
+        fixed = [
+            np.ascontiguousarray(a, dtype=np.int64 if a.dtype.kind in "iu" else np.float64)
+            if isinstance(a, np.ndarray)
+            else a
+            for a in args
+        ]
+        return kernel(*fixed)
+
+
+BACKENDS: tuple[str, ...] = ("fast", "reference")
+"""Names accepted by :func:`core_backend` (and a scenario's ``[core] backend``); ``fast`` is the default."""
+
+_REFERENCE = ReferenceCore()
+_FAST: list[FastCore] = []
+
+
+def core_backend(name: str) -> CoreBackend:
+    """The backend called ``name`` (one shared, stateless-per-call instance per process)."""
+    if name == "reference":
+        return _REFERENCE
+    if name == "fast":
+        if not _FAST:
+            _FAST.append(FastCore())
+        return _FAST[0]
+    raise ConfigError(f"unknown core backend {name!r}; one of {', '.join(BACKENDS)}")

@@ -1,0 +1,189 @@
+"""The compiled core (FastCore) against the numpy reference (ReferenceCore), the oracle: 1e-12 relative."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cic_swarm.core import kernels
+from cic_swarm.core.backend import BACKENDS, FastCore, PackedHerd, ReferenceCore, core_backend
+from cic_swarm.core.control import ICGains
+from cic_swarm.core.errors import ConfigError, EstimatorError
+from cic_swarm.core.estimator import EstimateState
+from cic_swarm.core.models import (
+    SATURATION_GAIN,
+    Array,
+    EvaderModel,
+    HerdModel,
+    Param,
+    register_model,
+    unregister_model,
+)
+from cic_swarm.scenario import load_scenario, loads_scenario, scenario_text
+from tests.unit.test_models import herd
+
+FAST = core_backend("fast")
+REF = core_backend("reference")
+RTOL = 1e-12
+
+
+def close(a: Array, b: Array, rtol: float = RTOL, scale: float = 0.0) -> bool:
+    """|a − b|_max ≤ rtol · max(|b|_max, scale) (relative to the reference's scale)."""
+    scale = max(float(np.abs(b).max(initial=0.0)), scale, 1e-300)
+    return float(np.abs(np.asarray(a) - b).max(initial=0.0)) <= rtol * scale
+
+
+def jacobian_scale(model: HerdModel, x: Array, u: Array) -> float:
+    """a·b·|∂g|_max: the scale of the saturated Jacobians' round-off. Deep in the saturation D = a b (1 − t²)
+    cancels (t ≈ 1), so |∂f| can be ~1e-16 while one ulp of g moves it by ε a b |∂g|; relative to |∂f| alone
+    no two summation orders agree there."""
+    raw = dataclasses.replace(model, saturation=False)
+    _, Jx, Ju = REF.evader_jacobians(raw, x, u)
+    ab = model.v_max / np.sqrt(2.0) * SATURATION_GAIN if model.saturation else 1.0
+    return float(ab * max(np.abs(Jx).max(), np.abs(Ju).max()))
+
+
+def spd(rng: np.random.Generator, d: int) -> Array:
+    A = rng.normal(size=(d, d))
+    out: Array = A @ A.T / d + 0.1 * np.eye(d)
+    return out
+
+
+def test_backends_by_name() -> None:
+    assert isinstance(core_backend("reference"), ReferenceCore)
+    assert isinstance(core_backend("fast"), FastCore)
+    assert core_backend("fast") is core_backend("fast")
+    assert {core_backend(n).name for n in BACKENDS} == set(BACKENDS)
+    with pytest.raises(ConfigError, match="unknown core backend 'numba'"):
+        core_backend("numba")
+
+
+@settings(max_examples=200, deadline=None)
+@given(herd())
+def test_velocity_and_jacobians_equal_the_reference(case: tuple[HerdModel, Array, Array]) -> None:
+    model, x, u = case
+    assert close(FAST.evader_velocity(model, x, u), REF.evader_velocity(model, x, u))
+    (f, Jx, Ju), (f_r, Jx_r, Ju_r) = FAST.evader_jacobians(model, x, u), REF.evader_jacobians(model, x, u)
+    assert f.shape == f_r.shape and Jx.shape == Jx_r.shape and Ju.shape == Ju_r.shape
+    scale = jacobian_scale(model, x, u)
+    assert close(f, f_r) and close(Jx, Jx_r, scale=scale) and close(Ju, Ju_r, scale=scale)
+
+
+@settings(max_examples=200, deadline=None)
+@given(herd(), st.integers(0, 2**32 - 1), st.booleans())
+def test_ic_law_equals_the_reference(case: tuple[HerdModel, Array, Array], seed: int, ff: bool) -> None:
+    model, x, u = case
+    rng = np.random.default_rng(seed)
+    gains = ICGains(feedforward=ff)
+    x_ref = x + rng.normal(0.0, 0.5, size=x.shape)
+    xd, xdd = rng.normal(0.0, 0.05, size=x.shape), rng.normal(0.0, 0.01, size=x.shape)
+    f, J_fx, J_u = REF.evader_jacobians(model, x, u)
+    fast = FAST.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xd, xdd)
+    ref = REF.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xd, xdd)
+    assert fast.shape == ref.shape == u.shape
+    assert close(fast, ref)
+
+
+@settings(max_examples=100, deadline=None)
+@given(herd(), st.integers(0, 2**32 - 1))
+def test_prediction_equals_the_reference(case: tuple[HerdModel, Array, Array], seed: int) -> None:
+    model, x, u = case
+    rng = np.random.default_rng(seed)
+    d = 2 * (model.M + u.shape[0])
+    est = EstimateState(rng.normal(size=d), spd(rng, d))
+    f, J_fx, J_u = REF.evader_jacobians(model, x, u)
+    udot = rng.normal(0.0, 0.3, size=u.shape)
+    fast = FAST.predict(est, f, J_fx, J_u, udot, 0.01, 0.02)
+    ref = REF.predict(est, f, J_fx, J_u, udot, 0.01, 0.02)
+    assert close(fast.xi, ref.xi) and close(fast.P, ref.P)
+    assert np.array_equal(fast.P, fast.P.T)
+
+
+@pytest.mark.parametrize("v_max", [0.4, 1.0])
+def test_clip_speeds_equals_the_reference(v_max: float) -> None:
+    rng = np.random.default_rng(3)
+    for scale in (0.01, 0.3, 100.0):
+        udot = rng.normal(0.0, scale, size=(7, 2))
+        assert np.array_equal(FAST.clip_speeds(udot, v_max), REF.clip_speeds(udot, v_max))
+
+
+@pytest.mark.parametrize("name", ["paper-massive-50x5", "paper-3x3-heterogeneous", "paper-5x5-exponential"])
+def test_scenario_herds_equal_the_reference(name: str) -> None:
+    """The embedded heterogeneous herd and the 50-evader herd with cohesion, at their starts."""
+    sc = load_scenario(name)
+    model, x, u = sc.herd_model(), sc.x0(), sc.u0()
+    assert PackedHerd.of(model) is not None
+    for fast, ref in zip(FAST.evader_jacobians(model, x, u), REF.evader_jacobians(model, x, u), strict=True):
+        assert close(fast, ref)
+
+
+def test_non_finite_prediction_raises_the_reference_error() -> None:
+    rng = np.random.default_rng(0)
+    model = HerdModel.uniform(2, "inverse")
+    x, u = np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([[3.0, 0.0]])
+    f, J_fx, J_u = REF.evader_jacobians(model, x, u)
+    P = spd(rng, 6)
+    P[0, 0] = np.nan
+    with pytest.raises(EstimatorError, match="prediction input"):
+        FAST.predict(EstimateState(np.zeros(6), P), f, J_fx, J_u, np.zeros((1, 2)), 0.01, 0.02)
+
+
+def test_a_model_without_kernel_runs_the_reference() -> None:
+    @register_model
+    class Linear(EvaderModel):
+        name = "test-linear-backend"
+        params = (Param("k", 0.5),)
+        k: Array
+
+        def velocity(self, x: Array, u: Array) -> Array:
+            out: Array = self.k[:, None] * (x - u.mean(axis=0))
+            return out
+
+        def linearise(self, x: Array, u: Array):  # type: ignore[no-untyped-def]
+            m, N = x.shape[0], u.shape[0]
+
+            def jac(scale: Array | None) -> tuple[Array, Array]:
+                s = np.ones((m, 2)) if scale is None else scale
+                J_xx = np.zeros((2 * m, 2))
+                J_u = np.zeros((2 * m, 2 * N))
+                for j in range(m):
+                    for a in range(2):
+                        J_xx[2 * j + a, a] = s[j, a] * self.k[j]
+                        J_u[2 * j + a, a::2] = -s[j, a] * self.k[j] / N
+                return J_xx, J_u
+
+            return self.velocity(x, u), jac
+
+    try:
+        model = HerdModel.from_evaders([("test-linear-backend", {}), ("inverse", {})])
+        assert PackedHerd.of(model) is None
+        x, u = np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([[3.0, 0.0], [0.0, 3.0]])
+        for fast, ref in zip(
+            FAST.evader_jacobians(model, x, u), REF.evader_jacobians(model, x, u), strict=True
+        ):
+            assert np.array_equal(fast, ref)
+    finally:
+        unregister_model("test-linear-backend")
+
+
+def test_kernel_model_codes() -> None:
+    sc = load_scenario("paper-3x3-heterogeneous")
+    packed = PackedHerd.of(sc.herd_model())
+    assert packed is not None
+    assert packed.kind.tolist() == [kernels.INVERSE, kernels.INVERSE, kernels.EXPONENTIAL]
+
+
+def test_scenario_core_backend_is_parsed_and_injected() -> None:
+    base = scenario_text("paper-cic-5x5-inverse")
+    assert load_scenario("paper-cic-5x5-inverse").core == "fast"
+    sc = loads_scenario(base + '\n[core]\nbackend = "reference"\n')
+    assert sc.core == "reference" and sc.core_backend() is REF
+    assert sc.make_controller().core is REF  # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match=r"core\.backend"):
+        loads_scenario(base + '\n[core]\nbackend = "numba"\n')
+    with pytest.raises(ConfigError, match=r"core\.threads"):
+        loads_scenario(base + "\n[core]\nthreads = 2\n")

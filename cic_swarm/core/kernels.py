@@ -17,6 +17,8 @@ finds it loads it in milliseconds instead of compiling. The first process on a f
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numba
 import numpy as np
@@ -44,8 +46,15 @@ _W2 = nt.Array(nt.float64, 2, "C")
 _HERD = (_R2, _R2, _I1, _R1, _R1, _R1, _R1, nt.float64, nt.boolean, nt.float64, nt.float64, nt.float64)
 
 
-def _kernel(signature: object) -> object:
-    return numba.njit(signature, cache=True, nogil=True, error_model="numpy")
+_Tuple: Any = nt.Tuple
+
+
+def _kernel(signature: object) -> Callable[[Callable[..., Any]], Any]:
+    """numba.njit with an explicit signature (compiled or loaded at import), cached on disk."""
+    out: Callable[[Callable[..., Any]], Any] = numba.njit(
+        signature, cache=True, nogil=True, error_model="numpy"
+    )
+    return out
 
 
 @_jit
@@ -155,7 +164,7 @@ def herd_velocity(
     return g
 
 
-@_kernel(nt.Tuple((_W1, _W2, _W2))(*_HERD))
+@_kernel(_Tuple((_W1, _W2, _W2))(*_HERD))
 def herd_linearise(
     x: np.ndarray,
     u: np.ndarray,
@@ -300,7 +309,7 @@ def clip_speeds(udot: np.ndarray, v_max: float) -> np.ndarray:
 
 
 @_kernel(
-    nt.Tuple((_W2, nt.boolean))(
+    _Tuple((_W2, nt.boolean))(
         _R1, _R2, _R2, _R2, _R2, _R1, _R1, nt.boolean, nt.float64, nt.float64, nt.float64, nt.float64
     )
 )
@@ -353,7 +362,7 @@ def ic_law(
     return _clip(udot, v_max), ok
 
 
-@_kernel(nt.Tuple((_W1, _W2, nt.boolean))(_R1, _R2, _R1, _R2, _R2, _R2, nt.float64, nt.float64))
+@_kernel(_Tuple((_W1, _W2, nt.boolean))(_R1, _R2, _R1, _R2, _R2, _R2, nt.float64, nt.float64))
 def predict_known_input(
     xi: np.ndarray,
     P: np.ndarray,

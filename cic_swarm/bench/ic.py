@@ -1,32 +1,43 @@
-"""``cic-swarm bench ic``: the cost of one IC step, analytic Jacobians vs central finite differences.
+"""``cic-swarm bench ic``: the cost of one control step — the compiled core against the numpy reference, and
+analytic Jacobians against central finite differences — and of whole ``sim`` runs, in one run.
 
 The authors' code differentiates the evader model numerically (central differences); cic_swarm uses the
-analytic Jacobians of spec §2. Both are timed here in the same run on the same model and states, and the
-ratio is reported, with the real-time factor of ``sim`` on the paper's four perfect-information scenarios.
+analytic Jacobians of spec §2, evaluated by one of two :mod:`cic_swarm.core.backend` implementations: the
+numpy reference (the oracle) and the compiled ``fast`` core. All are timed here in the same run on the same
+model and states (the backends alternately, so that other load on the machine hits both alike), and the
+ratios are reported; then the CPU time per simulated second of ``sim`` on the paper's scenarios (CIC
+included) with each backend, run alternately, and the largest difference of their summary numbers.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from cic_swarm.core.backend import CoreBackend, core_backend
 from cic_swarm.core.control import ICGains, ic_output_law
+from cic_swarm.core.estimator import EstimateState
 from cic_swarm.core.models import Array, HerdModel, evader_jacobians, evader_velocity
-from cic_swarm.scenario import load_scenario
+from cic_swarm.scenario import Scenario, load_scenario
 from cic_swarm.sim import run_sim
 
 SIM_SCENARIOS = (
+    "paper-cic-5x5-inverse",
     "paper-5x5-inverse",
     "paper-5x5-exponential",
     "paper-3x3-heterogeneous",
     "paper-massive-50x5",
 )
+TIMING_KEYS = frozenset({"wall_time_s", "real_time_factor", "runtime", "fusion"})
+"""Summary keys that measure the machine, not the run (left out of the fast-vs-reference comparison)."""
 
 
 def fd_jacobians(model: HerdModel, x: Array, u: Array, eps: float = 1e-6) -> tuple[Array, Array, Array]:
@@ -66,6 +77,14 @@ def _ic_step(
     return ic_output_law(f, Jfx, Ju, f, x.reshape(-1), x_ref.reshape(-1), z, gains)
 
 
+def _core_step(
+    core: CoreBackend, model: HerdModel, gains: ICGains, x: Array, u: Array, x_ref: Array
+) -> Array:
+    """One herder control step on a backend: f and the Jacobians, then the IC law (what the herder runs)."""
+    f, J_fx, J_u = core.evader_jacobians(model, x, u)
+    return core.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, np.zeros_like(x))
+
+
 def _time(fn: Callable[[], Any], clock: Callable[[], float], min_total_s: float = 0.3) -> float:
     """Median seconds per call over batches (at least min_total_s of work)."""
     fn()
@@ -94,6 +113,7 @@ def run_ic_bench(
     optionally, whole ``sim`` runs."""
     console = console or Console()
     rng = np.random.default_rng(0)
+    fast, ref = core_backend("fast"), core_backend("reference")
     cases = []
     for label, M, N, model in (
         ("5×5 inverse", 5, 5, HerdModel.uniform(5, "inverse", theta=1.0)),
@@ -107,16 +127,33 @@ def run_ic_bench(
         x_ref = x + rng.normal(0, 0.5, size=x.shape)
         gains = ICGains()
         args = (model, gains, x, u, x_ref)
-        ta = _time(lambda args=args: _ic_step(evader_jacobians, *args), clock)  # type: ignore[misc]
+        d = 2 * (M + N)
+        A = rng.normal(size=(d, d))
+        est = EstimateState(rng.normal(size=d), A @ A.T / d + np.eye(d))
+        f, J_fx, J_u = ref.evader_jacobians(model, x, u)
+        udot = ref.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, np.zeros_like(x))
+        step = {c.name: functools.partial(_core_step, c, *args) for c in (ref, fast)}
+        pred = {
+            c.name: functools.partial(c.predict, est, f, J_fx, J_u, udot, 0.01, 0.02) for c in (ref, fast)
+        }
+        t_step = _alternate(step, clock)
+        t_pred = _alternate(pred, clock)
         tf = _time(lambda args=args: _ic_step(fd_jacobians, *args), clock)  # type: ignore[misc]
         ua = _ic_step(evader_jacobians, model, gains, x, u, x_ref)
         uf = _ic_step(fd_jacobians, model, gains, x, u, x_ref)
         cases.append(
             {
                 "case": label,
-                "analytic_us": ta * 1e6,
+                "d": d,
+                "analytic_us": t_step["reference"] * 1e6,
+                "fast_us": t_step["fast"] * 1e6,
+                "fast_speedup": t_step["reference"] / t_step["fast"],
+                "fast_udot_diff": float(np.abs(_core_step(fast, *args) - _core_step(ref, *args)).max()),
+                "predict_reference_us": t_pred["reference"] * 1e6,
+                "predict_fast_us": t_pred["fast"] * 1e6,
+                "predict_speedup": t_pred["reference"] / t_pred["fast"],
                 "fd_us": tf * 1e6,
-                "speedup": tf / ta,
+                "speedup": tf / t_step["reference"],
                 "udot_diff": float(np.abs(ua - uf).max()),
             }
         )
@@ -125,43 +162,135 @@ def run_ic_bench(
     return {"ic_step": cases, "sim": sims}
 
 
+def _alternate(
+    fns: Mapping[str, Callable[[], Any]], clock: Callable[[], float], rounds: int = 3
+) -> dict[str, float]:
+    """Median seconds per call of each function, timed in alternation (``rounds`` times each, then the
+    median of those), so that load that comes and goes on a shared machine falls on all of them alike."""
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            times[k].append(_time(fn, clock, min_total_s=0.1))
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def _ic_table(cases: list[dict[str, Any]]) -> Table:
-    table = Table(title="One IC step: analytic Jacobians vs central differences (same run)")
-    for c in ("case", "analytic [µs]", "finite diff. [µs]", "speed-up", "max |Δu̇| [m/s]"):
+    table = Table(
+        title="One control step: compiled core vs numpy reference vs central differences (same run)"
+    )
+    for c in (
+        "case",
+        "d",
+        "IC step reference [µs]",
+        "IC step fast [µs]",
+        "fast speed-up",
+        "predict reference [µs]",
+        "predict fast [µs]",
+        "fast speed-up ",
+        "finite diff. [µs]",
+        "analytic vs FD",
+        "max |Δu̇| fast−ref / FD−analytic [m/s]",
+    ):
         table.add_column(c, justify="right")
     for case in cases:
         table.add_row(
             str(case["case"]),
+            str(case["d"]),
             f"{case['analytic_us']:.1f}",
+            f"{case['fast_us']:.1f}",
+            f"{case['fast_speedup']:.1f}×",
+            f"{case['predict_reference_us']:.1f}",
+            f"{case['predict_fast_us']:.1f}",
+            f"{case['predict_speedup']:.1f}×",
             f"{case['fd_us']:.1f}",
             f"{case['speedup']:.1f}×",
-            f"{case['udot_diff']:.1e}",
+            f"{case['fast_udot_diff']:.1e} / {case['udot_diff']:.1e}",
         )
     return table
 
 
-def _sim_runs(clock: Callable[[], float], console: Console) -> list[dict[str, Any]]:
-    """Whole ``sim`` runs of :data:`SIM_SCENARIOS`: their real-time factors, printed as a table."""
-    st = Table(title="cic-swarm sim: real-time factor (perfect information)")
-    for c in ("scenario", "sim time [s]", "wall [s]", "real-time factor", "success"):
+def _numbers(d: Any, prefix: str = "") -> Iterator[tuple[str, float]]:
+    """Every number of a summary (nested dicts and lists flattened), timing keys left out."""
+    if isinstance(d, dict):
+        for k, v in d.items():
+            if not prefix and k in TIMING_KEYS:
+                continue
+            yield from _numbers(v, f"{prefix}{k}.")
+    elif isinstance(d, list):
+        for i, v in enumerate(d):
+            yield from _numbers(v, f"{prefix}{i}.")
+    elif isinstance(d, int | float) and not isinstance(d, bool):
+        yield prefix.rstrip("."), float(d)
+
+
+def summary_difference(a: dict[str, Any], b: dict[str, Any]) -> float:
+    """max |a − b| / max(|a|, 1e-12) over the numbers of two summaries (timings left out); inf when their
+    keys or non-numeric values differ."""
+    na, nb = dict(_numbers(a)), dict(_numbers(b))
+    if na.keys() != nb.keys():
+        return float("inf")
+    return max((abs(na[k] - nb[k]) / max(abs(na[k]), 1e-12) for k in na), default=0.0)
+
+
+def _cpu_run(sc: Scenario, cpu: Callable[[], float]) -> tuple[float, dict[str, Any]]:
+    c0 = cpu()
+    summary = run_sim(sc).summary
+    return cpu() - c0, summary
+
+
+def _sim_runs(
+    clock: Callable[[], float], console: Console, cpu: Callable[[], float] = time.process_time
+) -> list[dict[str, Any]]:
+    """Whole ``sim`` runs of :data:`SIM_SCENARIOS` with each core, alternately (reference, fast, reference,
+    fast): CPU time per simulated second of each (the median of its two runs), their ratio, the real-time
+    factor of the fast runs and the largest relative difference of the two summaries."""
+    st = Table(
+        title="cic-swarm sim: CPU per simulated second, numpy reference vs compiled core (alternately)"
+    )
+    for c in (
+        "scenario",
+        "sim time [s]",
+        "reference [ms CPU / sim s]",
+        "fast [ms CPU / sim s]",
+        "reference / fast",
+        "real-time factor (fast)",
+        "max rel. diff. of summary",
+        "success",
+    ):
         st.add_column(c, justify="right")
     sims = []
     for name in SIM_SCENARIOS:
-        r = run_sim(load_scenario(name), clock=clock).summary
+        base = load_scenario(name)
+        cpu_s: dict[str, list[float]] = {"reference": [], "fast": []}
+        summaries: dict[str, dict[str, Any]] = {}
+        for _ in range(2):
+            for backend in ("reference", "fast"):
+                used, summaries[backend] = _cpu_run(dataclasses.replace(base, core=backend), cpu)
+                cpu_s[backend].append(used)
+        r = summaries["fast"]
+        per_s = {k: 1e3 * statistics.median(v) / r["sim_time_s"] for k, v in cpu_s.items()}
+        diff = summary_difference(summaries["reference"], r)
         sims.append(
             {
                 "scenario": name,
                 "sim_time_s": r["sim_time_s"],
+                "cpu_ms_per_sim_s_reference": per_s["reference"],
+                "cpu_ms_per_sim_s_fast": per_s["fast"],
+                "ratio": per_s["reference"] / per_s["fast"],
                 "wall_time_s": r["wall_time_s"],
                 "real_time_factor": r["real_time_factor"],
+                "summary_max_rel_diff": diff,
                 "success": r["success"],
             }
         )
         st.add_row(
             name,
             f"{r['sim_time_s']:g}",
-            f"{r['wall_time_s']:.2f}",
+            f"{per_s['reference']:.1f}",
+            f"{per_s['fast']:.1f}",
+            f"{per_s['reference'] / per_s['fast']:.2f}×",
             f"{r['real_time_factor']:.0f}×",
+            f"{diff:.1e}",
             "yes" if r["success"] else "no",
         )
     console.print(st)

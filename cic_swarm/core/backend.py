@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from cic_swarm.core import control, estimator, kalman, models
+from cic_swarm.core import control, estimator, fusion, kalman, models
 from cic_swarm.core.errors import ConfigError
 from cic_swarm.core.estimator import EstimateState
 from cic_swarm.core.fusion import FusionResult
@@ -230,6 +230,8 @@ class FastCore:
 
         self._k = kernels
         self._ref = ReferenceCore()
+        self.newton = fusion.NewtonKernels(self.simplex_qp, self.fusion_derivatives, self.fusion_value)
+        """The fusion's Newton evaluations, compiled (``trace_info`` has a closed form and needs none)."""
         self._packed: weakref.WeakKeyDictionary[HerdModel, tuple[tuple[Any, ...] | None]] = (
             weakref.WeakKeyDictionary()
         )
@@ -327,7 +329,35 @@ class FastCore:
         *,
         validate: bool = True,
     ) -> tuple[FloatArray, FloatArray, FusionResult]:
-        return kalman.codkf_update(pairs, objective, solver, lam0, ids, validate=validate)
+        return kalman.codkf_update(
+            pairs, objective, solver, lam0, ids, validate=validate, kernels=self.newton
+        )
+
+    def fusion_derivatives(
+        self, S: Array, lam: Array, objective: str
+    ) -> tuple[float, Array, Array, float] | None:
+        """:func:`cic_swarm.core.fusion._derivatives` compiled (:func:`cic_swarm.core.kernels.fusion_derivatives`)."""
+        value, g, H, gap, ok = _call(self._k.fusion_derivatives, S, lam, _OBJECTIVE_CODES[objective])
+        return (value, g, H, gap) if ok else None
+
+    def fusion_value(self, S: Array, lam: Array, objective: str) -> float:
+        """The natural f at λ (:func:`cic_swarm.core.kernels.fusion_value`), ±inf off the PD cone."""
+        value, ok = _call(self._k.fusion_value, S, lam, _OBJECTIVE_CODES[objective])
+        if not ok:
+            return float("inf") if objective == "trace_cov" else float("-inf")
+        return float(value)
+
+    def simplex_qp(self, H: Array, g: Array, lam: Array) -> Array:
+        """The Newton step's QP compiled (:func:`cic_swarm.core.kernels.simplex_qp`); the reference
+        (:func:`cic_swarm.core.fusion._simplex_qp`, with its least-squares fallback) on a singular KKT matrix."""
+        delta, ok = _call(self._k.simplex_qp, H, g, lam)
+        if not ok:
+            return fusion._simplex_qp(H, g, lam)
+        out: Array = delta
+        return out
+
+
+_OBJECTIVE_CODES = {"trace_cov": 0, "logdet": 1, "trace_info": -1}
 
 
 def _call(kernel: Any, *args: Any) -> Any:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import importlib
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -65,6 +66,15 @@ _SIMPLEX_ATOL = 1e-8
 _ARMIJO = 1e-4
 _GAP_HALVINGS = 30
 _ROUNDOFF = 64.0 * float(np.finfo(np.float64).eps)
+
+QPSolver = Callable[[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
+"""The Newton step's QP on the simplex, (H, g, λ) → δ (:func:`_simplex_qp`)."""
+Derivatives = Callable[
+    [NDArray[np.float64], NDArray[np.float64], str], "tuple[float, Any, Any, float] | None"
+]
+"""(S, λ, objective) → (f, g, H, gap) at λ, or None off the PD cone (:func:`_derivatives`)."""
+Value = Callable[[NDArray[np.float64], NDArray[np.float64], str], float]
+"""(S, λ, objective) → the natural f at λ, ±inf off the PD cone (:func:`_natural_value` of :func:`_fused`)."""
 
 _potrf = scipy.linalg.lapack.dpotrf
 """LAPACK dpotrf: the Cholesky factor of a symmetric positive definite matrix."""
@@ -491,6 +501,24 @@ def _simplex_qp(H: Array, g: Array, lam: Array) -> Array:
     return delta
 
 
+def _value(S: Array, lam: Array, objective: str) -> float:
+    return _natural_value(_fused(S, lam), objective)
+
+
+@dataclass(frozen=True)
+class NewtonKernels:
+    """The evaluations of the fast solver's Newton iteration: the reference functions of this module, or
+    compiled ones with the same contracts (:class:`cic_swarm.core.backend.FastCore` injects those)."""
+
+    qp: QPSolver = _simplex_qp
+    derivatives: Derivatives = _derivatives
+    value: Value = _value
+
+
+REFERENCE_KERNELS = NewtonKernels()
+"""The numpy reference evaluations (the oracle)."""
+
+
 def _newton(
     S: Array,
     objective: str,
@@ -498,11 +526,14 @@ def _newton(
     gap_tol: float,
     max_iter: int,
     der: tuple[float, Array, Array, float] | None,
+    kernels: NewtonKernels | None = None,
 ) -> tuple[Array, int, float, float]:
     """Damped Newton on the simplex (exact QP step, Armijo backtracking in the PD cone), stop on the gap.
 
-    ``der`` is :func:`_derivatives` at the start ``lam`` (None if S(lam) is not positive definite).
+    ``der`` is :func:`_derivatives` at the start ``lam`` (None if S(lam) is not positive definite);
+    ``kernels`` the evaluations to use (None: the reference functions of this module).
     """
+    kern = kernels or REFERENCE_KERNELS
     k = S.shape[0]
     iterations = 0
     if der is None:  # the caller guarantees a PD start
@@ -516,7 +547,7 @@ def _newton(
         # shift g by a constant (the same QP on 1ᵀδ = 0): the KKT multiplier is then O(gap), not O(|g|),
         # so its round-off does not leak into 1ᵀδ and the slope
         g_c = g - float(g @ lam)
-        step = _simplex_qp(H + mu * np.eye(k), g_c, lam)
+        step = kern.qp(H + mu * np.eye(k), g_c, lam)
         slope = float(g_c @ step)
         if not slope < 0.0:  # H + μI is PD, so this only happens at round-off: nothing left to gain
             break
@@ -526,7 +557,7 @@ def _newton(
         while -t * slope > allowance:  # Armijo backtracking while the decrease is resolvable
             trial = np.clip(lam + t * step, 0.0, None)
             trial /= float(np.sum(trial))
-            f_trial = _to_min(_natural_value(_fused(S, trial), objective), objective)  # inf off the PD cone
+            f_trial = _to_min(kern.value(S, trial, objective), objective)  # inf off the PD cone
             if f_trial <= f + _ARMIJO * t * slope + allowance:
                 accepted = trial
                 break
@@ -539,7 +570,7 @@ def _newton(
             for _ in range(_GAP_HALVINGS):
                 trial = np.clip(lam + t * step, 0.0, None)
                 trial /= float(np.sum(trial))
-                cand = _derivatives(S, trial, objective)
+                cand = kern.derivatives(S, trial, objective)
                 if cand is not None and cand[3] < gap:
                     accepted, new = trial, cand
                     break
@@ -547,7 +578,7 @@ def _newton(
             if accepted is None:
                 break
         else:
-            new = _derivatives(S, accepted, objective)
+            new = kern.derivatives(S, accepted, objective)
         if new is None:
             break
         lam, der = accepted, new
@@ -561,6 +592,8 @@ def solve_fast(
     lam0: ArrayLike | None = None,
     gap_tol: float = 1e-10,
     max_iter: int = 50,
+    *,
+    kernels: NewtonKernels | None = None,
 ) -> FusionResult:
     """Solve the fusion program of spec §4 without an SDP solver.
 
@@ -581,6 +614,7 @@ def solve_fast(
         fused information is not positive definite. Ignored by ``trace_info``.
     gap_tol : relative stopping tolerance on the Frank–Wolfe gap.
     max_iter : safety net on the number of Newton iterations (the stop is the gap).
+    kernels : the Newton iteration's evaluations (:class:`NewtonKernels`); None = this module's (reference).
 
     Returns
     -------
@@ -595,11 +629,16 @@ def solve_fast(
         a malformed ``lam0`` (shape, non-finite) or a negative tolerance / iteration limit.
     """
     _check_objective(objective)
-    return _solve_fast(_as_stack(S_stack), objective, lam0, gap_tol, max_iter)
+    return _solve_fast(_as_stack(S_stack), objective, lam0, gap_tol, max_iter, kernels)
 
 
 def _solve_fast(
-    S: Array, objective: str, lam0: ArrayLike | None, gap_tol: float, max_iter: int
+    S: Array,
+    objective: str,
+    lam0: ArrayLike | None,
+    gap_tol: float,
+    max_iter: int,
+    kernels: NewtonKernels | None = None,
 ) -> FusionResult:
     k = S.shape[0]
     if not (np.isfinite(gap_tol) and gap_tol >= 0.0):
@@ -619,11 +658,11 @@ def _solve_fast(
     der = None
     if start is not None:  # the warm start, if its fused information is positive definite
         w0 = _project_simplex(np.array([start[grp].sum() for grp in groups]))
-        der = _derivatives(reps, w0, objective)
+        der = (kernels or REFERENCE_KERNELS).derivatives(reps, w0, objective)
     if der is None:
         w0 = np.full(m, 1.0 / m)
-        der = _derivatives(reps, w0, objective)
-    w, iterations, value, gap = _newton(reps, objective, w0, gap_tol, max_iter, der)
+        der = (kernels or REFERENCE_KERNELS).derivatives(reps, w0, objective)
+    w, iterations, value, gap = _newton(reps, objective, w0, gap_tol, max_iter, der, kernels)
     if m == k:  # no identical priors: the last Newton evaluation is exactly at the returned λ
         return _result(S, w, objective, iterations, "fast", known=(value, gap))
     lam = np.zeros(k)
@@ -725,6 +764,7 @@ def fuse(
     gap_tol: float = 1e-10,
     *,
     validate: bool = True,
+    kernels: NewtonKernels | None = None,
 ) -> FusionResult:
     """Prior fusion of one communication round (spec §3 step 4): λ, S* = Σ λ_j S_j and s* = Σ λ_j s_j.
 
@@ -746,6 +786,7 @@ def fuse(
         symmetric and positive definite (:func:`~cic_swarm.core.kalman.prior_information` builds them so;
         an agent decodes gossiped pairs through ``transport.messages``, which checks exactly this). The
         result is then the same bit for bit, without the k + 1 extra factorisations.
+    kernels : the fast solver's evaluations (:class:`NewtonKernels`); None = this module's (the reference).
 
     Returns
     -------
@@ -766,7 +807,7 @@ def fuse(
         S = np.asarray(S_stack, dtype=np.float64)
         s = None if s_stack is None else np.asarray(s_stack, dtype=np.float64)
     if solver == "fast":
-        res = _solve_fast(S, objective, lam0, gap_tol, 50)
+        res = _solve_fast(S, objective, lam0, gap_tol, 50, kernels)
     else:
         res = _solve_cvxpy(S, objective)
     if s is None:

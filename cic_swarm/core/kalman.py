@@ -19,7 +19,7 @@ import scipy.linalg.lapack
 from numpy.typing import NDArray
 
 from cic_swarm.core.errors import EstimatorError
-from cic_swarm.core.fusion import FusionResult, fuse
+from cic_swarm.core.fusion import FusionResult, NewtonKernels, fuse
 
 __all__ = [
     "FloatArray",
@@ -444,6 +444,7 @@ def codkf_update(
     ids: Sequence[int] | None = None,
     *,
     validate: bool = True,
+    kernels: NewtonKernels | None = None,
 ) -> tuple[FloatArray, FloatArray, FusionResult]:
     """One CO-DKF update of node i from the pairs of its closed neighbourhood (co-dkf.md §3 steps 3–5).
 
@@ -476,6 +477,8 @@ def codkf_update(
         computed from Cholesky factors, x* = S*⁻¹ s* by a solve and P̂ = L⁻ᵀ L⁻¹ with S* + Y = L Lᵀ, equal
         to the default up to round-off. A fused or posterior information that is not positive definite
         still raises.
+    kernels : the fast solver's evaluations, passed to :func:`~cic_swarm.core.fusion.fuse` (None: the
+        reference functions).
 
     Returns
     -------
@@ -521,6 +524,7 @@ def codkf_update(
         solver=solver,
         lam0=None if lam0 is None else lam0[order],
         validate=validate,
+        kernels=kernels,
     )
     if ids is not None:  # λ back in the order of pairs
         lam = np.empty(k)

@@ -411,3 +411,219 @@ def predict_known_input(
     for r in range(d):
         total += xi_bar[r]
     return xi_bar, out, math.isfinite(total)
+
+
+@_jit
+def _lu_solve(K: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
+    """K x = b by Gaussian elimination with partial pivoting (what LAPACK gesv computes); False if singular."""
+    n = K.shape[0]
+    A = K.copy()
+    x = b.copy()
+    for c in range(n):
+        piv = c
+        best = abs(A[c, c])
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > best:
+                best = abs(A[r, c])
+                piv = r
+        if best == 0.0:
+            return x, False
+        if piv != c:
+            for j in range(n):
+                A[c, j], A[piv, j] = A[piv, j], A[c, j]
+            x[c], x[piv] = x[piv], x[c]
+        for r in range(c + 1, n):
+            m = A[r, c] / A[c, c]
+            if m != 0.0:
+                for j in range(c + 1, n):
+                    A[r, j] -= m * A[c, j]
+                x[r] -= m * x[c]
+    for r in range(n - 1, -1, -1):
+        t = x[r]
+        for j in range(r + 1, n):
+            t -= A[r, j] * x[j]
+        x[r] = t / A[r, r]
+    return x, True
+
+
+@_kernel(_Tuple((_W1, nt.boolean))(_R2, _R1, _R1))
+def simplex_qp(H: np.ndarray, g: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(δ, ok): :func:`cic_swarm.core.fusion._simplex_qp`, the primal active-set QP of the Newton step.
+
+    argmin_δ gᵀδ + ½ δᵀHδ  s.t.  1ᵀδ = 0,  λ + δ ≥ 0; each working set solves [[H_FF, 1], [1ᵀ, 0]] [p; ν] =
+    [−∇_F; 0]. ``ok`` is False when a KKT matrix is singular (the caller then runs the reference, whose
+    least-squares fallback handles it).
+    """
+    k = g.shape[0]
+    delta = np.zeros(k)
+    free = lam > 0.0
+    gmax = 1.0
+    for i in range(k):
+        gmax = max(gmax, abs(g[i]))
+    tol = 4.0 * 2.220446049250313e-16 * gmax
+    for _ in range(8 * k + 20):
+        F = np.flatnonzero(free)
+        n = F.shape[0]
+        grad = g + np.dot(H, delta)
+        K = np.ones((n + 1, n + 1))
+        for a in range(n):
+            for b in range(n):
+                K[a, b] = H[F[a], F[b]]
+        K[n, n] = 0.0
+        rhs = np.zeros(n + 1)
+        for a in range(n):
+            rhs[a] = -grad[F[a]]
+        sol, ok = _lu_solve(K, rhs)
+        if not ok:
+            return delta, False
+        nu = sol[n]
+        alpha = 1.0
+        block = -1
+        best = math.inf
+        for a in range(n):
+            p = sol[a]
+            if p < 0.0:
+                ratio = (lam[F[a]] + delta[F[a]]) / -p
+                if ratio < best:
+                    best = ratio
+                    block = F[a]
+        if best < 1.0:
+            alpha = max(0.0, best)
+        else:
+            block = -1
+        for a in range(n):
+            delta[F[a]] += alpha * sol[a]
+        if block >= 0:  # a weight hit zero: fix it and re-solve
+            delta[block] = -lam[block]
+            free[block] = False
+            continue
+        Hd = g + np.dot(H, delta)
+        i_min = -1
+        eta_min = math.inf
+        for i in range(k):
+            if not free[i]:
+                eta = Hd[i] + nu
+                if eta < eta_min:
+                    eta_min = eta
+                    i_min = i
+        if i_min < 0 or eta_min >= -tol:
+            break
+        free[i_min] = True
+    return delta, True
+
+
+TRACE_COV = 0
+"""Objective code of ``trace_cov`` (min Tr S(λ)⁻¹) for :func:`fusion_derivatives`."""
+LOGDET = 1
+"""Objective code of ``logdet`` (max log det S(λ))."""
+
+
+@_jit
+def _fused_cholesky(S: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """S(λ) = sym(Σ_j λ_j S_j) (d, d), its lower Cholesky factor L (LAPACK potrf) and whether it is PD."""
+    k, d, _ = S.shape
+    M = np.dot(lam, S.reshape(k, d * d)).reshape(d, d)  # Σ_j λ_j S_j (BLAS gemv)
+    Sf = 0.5 * (M + M.T)
+    try:
+        L = np.linalg.cholesky(Sf)
+    except Exception:  # not positive definite
+        return Sf, Sf, False
+    for a in range(d):
+        if not (L[a, a] > 0.0 and math.isfinite(L[a, a])):
+            return Sf, L, False
+    return Sf, L, True
+
+
+@_jit
+def _lower_inverse(L: np.ndarray) -> np.ndarray:
+    """L⁻¹ of a lower-triangular L (d, d) by forward substitution (what LAPACK trtri computes)."""
+    d = L.shape[0]
+    X = np.zeros((d, d))
+    for c in range(d):
+        X[c, c] = 1.0 / L[c, c]
+        for r in range(c + 1, d):
+            t = 0.0
+            for m in range(c, r):
+                t += L[r, m] * X[m, c]
+            X[r, c] = -t / L[r, r]
+    return X
+
+
+@_kernel(_Tuple((nt.float64, nt.boolean))(nt.Array(nt.float64, 3, "C", readonly=True), _R1, nt.int64))
+def fusion_value(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, bool]:
+    """(f, PD): :func:`cic_swarm.core.fusion._natural_value` of S(λ) — Tr S(λ)⁻¹ or log det S(λ)."""
+    _, L, ok = _fused_cholesky(S, lam)
+    if not ok:
+        return 0.0, False
+    d = L.shape[0]
+    if objective == LOGDET:
+        v = 0.0
+        for a in range(d):
+            v += math.log(L[a, a])
+        return 2.0 * v, True
+    X = _lower_inverse(L)  # Tr S⁻¹ = Tr(L⁻ᵀ L⁻¹) = ‖L⁻¹‖_F²
+    v = 0.0
+    for a in range(d):
+        for b in range(a + 1):
+            v += X[a, b] * X[a, b]
+    return v, True
+
+
+@_kernel(
+    _Tuple((nt.float64, _W1, _W2, nt.float64, nt.boolean))(
+        nt.Array(nt.float64, 3, "C", readonly=True), _R1, nt.int64
+    )
+)
+def fusion_derivatives(
+    S: np.ndarray, lam: np.ndarray, objective: int
+) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
+    """(f, g, H, gap, PD): :func:`cic_swarm.core.fusion._derivatives` — the natural f, gradient and Hessian of
+    the minimised f and the Frank–Wolfe gap at λ, with P = S(λ)⁻¹ = L⁻ᵀ L⁻¹:
+
+    trace_cov: g_j = −⟨S_j, P²⟩, H_jk = 2 Tr(P S_j P S_k P);  logdet: g_j = −⟨S_j, P⟩, H_jk = Tr(P S_j P S_k).
+    """
+    k, d, _ = S.shape
+    H = np.zeros((k, k))
+    _, L, ok = _fused_cholesky(S, lam)
+    if not ok:
+        return 0.0, np.zeros(k), H, 0.0, False
+    X = _lower_inverse(L)
+    Pm = np.dot(X.T, X)
+    P = 0.5 * (Pm + Pm.T)
+    if objective == TRACE_COV:
+        W = np.dot(P, P)
+        value = 0.0
+        for a in range(d):
+            value += P[a, a]
+    else:
+        W = P
+        value = 0.0
+        for a in range(d):
+            value += math.log(L[a, a])
+        value *= 2.0
+    Sflat = S.reshape(k, d * d)
+    g = -np.dot(Sflat, W.reshape(d * d))  # −⟨S_j, W⟩ (P and S_j symmetric)
+    gl = 0.0
+    gmin = math.inf
+    for j in range(k):
+        gl += g[j] * lam[j]
+        gmin = min(gmin, g[j])
+    gap = max(0.0, gl - gmin)
+    # G_j = P S_j for every j as one product: [S_1 … S_k] stacked is (k d, d), and P S_j = (S_j P)ᵀ
+    G = np.dot(S.reshape(k * d, d), P).reshape(k, d, d)  # S_j P = (P S_j)ᵀ  (S_j, P symmetric)
+    if objective == TRACE_COV:
+        C = np.dot(S.reshape(k * d, d), W).reshape(k, d * d)  # C_j = S_j P²
+        # Tr(P S_j P S_m P) = ⟨S_j P², (S_m P)ᵀ⟩ = ⟨C_j, G_mᵀ⟩; G_mᵀ = P S_m
+        Gt = np.empty((k, d, d))
+        for m in range(k):
+            Gt[m] = G[m].T
+        Hm = 2.0 * np.dot(C, Gt.reshape(k, d * d).T)
+    else:  # Tr(P S_j P S_m) = ⟨(S_j P)ᵀ, S_m P⟩ = ⟨G_jᵀ, G_m⟩
+        Gt = np.empty((k, d, d))
+        for m in range(k):
+            Gt[m] = G[m].T
+        Hm = np.dot(Gt.reshape(k, d * d), G.reshape(k, d * d).T)
+    for j in range(k):
+        for m in range(k):
+            H[j, m] = 0.5 * (Hm[j, m] + Hm[m, j])
+    return value, g, H, gap, True

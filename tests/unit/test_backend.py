@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cic_swarm.core import kernels
+from cic_swarm.bench.fusion import random_fusion_problems
+from cic_swarm.core import fusion, kernels
 from cic_swarm.core.backend import BACKENDS, FastCore, PackedHerd, ReferenceCore, core_backend
 from cic_swarm.core.control import ICGains
 from cic_swarm.core.errors import ConfigError, EstimatorError
@@ -187,3 +188,39 @@ def test_scenario_core_backend_is_parsed_and_injected() -> None:
         loads_scenario(base + '\n[core]\nbackend = "numba"\n')
     with pytest.raises(ConfigError, match=r"core\.threads"):
         loads_scenario(base + "\n[core]\nthreads = 2\n")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 2**16),
+    st.sampled_from([4, 12, 20]),
+    st.integers(2, 6),
+    st.sampled_from(["trace_cov", "logdet"]),
+)
+def test_fusion_kernels_equal_the_reference(seed: int, d: int, k: int, objective: str) -> None:
+    """The compiled derivative, value and QP evaluations, and the whole Newton solve, against fusion.py's."""
+    S = random_fusion_problems(seed, d, k, 1)[0]
+    lam = np.random.default_rng(seed).dirichlet(np.ones(k))
+    fast, ref = FAST.fusion_derivatives(S, lam, objective), fusion._derivatives(S, lam, objective)  # type: ignore[attr-defined]
+    assert fast is not None and ref is not None
+    assert abs(fast[0] - ref[0]) <= RTOL * abs(ref[0])
+    assert close(fast[1], ref[1]) and close(fast[2], ref[2])
+    assert abs(fast[3] - ref[3]) <= RTOL * float(np.abs(ref[1]).max())
+    assert FAST.fusion_value(S, lam, objective) == pytest.approx(fusion._value(S, lam, objective), rel=RTOL)  # type: ignore[attr-defined]
+    H, g = ref[2] + 1e-12 * np.eye(k), ref[1] - float(ref[1] @ lam)
+    assert close(FAST.simplex_qp(H, g, lam), fusion._simplex_qp(H, g, lam), rtol=1e-9)  # type: ignore[attr-defined]
+    a = fusion.solve_fast(S, objective, kernels=FAST.newton)  # type: ignore[attr-defined]
+    b = fusion.solve_fast(S, objective)
+    assert a.objective == pytest.approx(b.objective, rel=RTOL)
+    assert np.abs(a.lam - b.lam).max() <= 1e-9
+    assert a.gap <= 1e-10 * max(1.0, abs(a.objective)) or a.gap <= 2 * b.gap
+
+
+def test_fusion_value_off_the_cone_and_singular_fallbacks() -> None:
+    S = np.stack([np.diag([1.0, 1.0]), np.diag([1.0, 1.0])])
+    assert FAST.fusion_value(S, np.array([0.0, 0.0]), "trace_cov") == np.inf  # type: ignore[attr-defined]
+    assert FAST.fusion_value(S, np.array([0.0, 0.0]), "logdet") == -np.inf  # type: ignore[attr-defined]
+    assert FAST.fusion_derivatives(S, np.array([0.0, 0.0]), "trace_cov") is None  # type: ignore[attr-defined]
+    H = np.zeros((2, 2))  # a singular KKT matrix: the reference's least-squares fallback
+    g, lam = np.array([1.0, -1.0]), np.array([0.5, 0.5])
+    assert np.array_equal(FAST.simplex_qp(H, g, lam), fusion._simplex_qp(H, g, lam))  # type: ignore[attr-defined]

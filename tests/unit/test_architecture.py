@@ -909,6 +909,10 @@ BROAD_EXCEPT_ALLOWED: dict[tuple[str, str], str] = {
     ("cic_swarm/world/main.py", "run_world"): (
         "best effort: tell the run that the world failed while the original exception propagates (re-raised)"
     ),
+    ("cic_swarm/core/kernels.py", "_fused_cholesky"): (
+        "numba's nopython mode can catch only `Exception` (np.linalg.cholesky raises LinAlgError on a matrix "
+        "that is not positive definite); the kernel turns it into its not-PD flag, which the caller acts on"
+    ),
     ("cic_swarm/bench/fusion.py", "_cvxpy_worker"): (
         "a benchmark child reports any failure to its parent over the pipe (the parent decides); the last "
         "send may fail when the parent is gone"

@@ -29,6 +29,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from cic_swarm.core.backend import FastCore, core_backend
 from cic_swarm.core.fusion import OBJECTIVES, solve_cvxpy, solve_fast
 from cic_swarm.errors import FusionError
 
@@ -43,6 +44,13 @@ class FusionBenchRow(TypedDict):
     objective: str
     problems: int
     fast_median_ms: float
+    """the fast solver on the numpy reference evaluations (the oracle)."""
+    compiled_median_ms: float
+    """the same solver on the compiled core's evaluations (``FastCore.newton``), timed alternately with it."""
+    compiled_speedup: float
+    """fast_median_ms / compiled_median_ms."""
+    compiled_rel_diff_max: float
+    """max over the problems of |f(λ_compiled) − f(λ_reference)| / |f(λ_reference)|."""
     fast_max_iterations: int
     fast_max_gap: float
     """max over the problems of the fast solver's Frank–Wolfe gap (absolute)."""
@@ -53,7 +61,9 @@ class FusionBenchRow(TypedDict):
     cvxpy_median_ms: float | None
     """median over the solved problems; None when CVXPY exceeded the budget (``cvxpy_solved == 0``)."""
     ratio: float | None
-    """cvxpy median / fast median."""
+    """cvxpy median / fast median (the reference evaluations)."""
+    compiled_ratio: float | None
+    """cvxpy median / compiled median."""
     rel_diff_max: float | None
     """max over the solved problems of |f(λ_fast) − f(λ_cvxpy)| / |f(λ_fast)|, both evaluated exactly."""
     cvxpy_detail: str
@@ -316,6 +326,8 @@ def run_fusion_bench(
     if not dims or not neighbours or min(dims) < 1 or min(neighbours) < 1:
         raise FusionError(f"dims and neighbours must be non-empty and >= 1, got {dims!r} and {neighbours!r}")
     console = console if console is not None else Console(stderr=True)
+    compiled = core_backend("fast")
+    assert isinstance(compiled, FastCore)
     cells = [(d, k) for d in sorted(set(dims)) for k in sorted(set(neighbours))]
     exceeded: list[tuple[int, int]] = []
     rows: list[FusionBenchRow] = []
@@ -333,18 +345,25 @@ def run_fusion_bench(
             progress.update(task, description=f"{label}: fast")
             batch = random_fusion_problems(seed, d, k, problems)
             times: list[float] = []
+            times_c: list[float] = []
             f_fast: list[float] = []
             gaps: list[float] = []
             iters: list[int] = []
+            rel_c: list[float] = []
             for S in batch:
-                for _ in range(repeats):
+                for _ in range(repeats):  # reference and compiled evaluations alternately
                     t0 = clock()
                     res = solve_fast(S, objective)
                     times.append(clock() - t0)
+                    t0 = clock()
+                    res_c = solve_fast(S, objective, kernels=compiled.newton)
+                    times_c.append(clock() - t0)
                 f_fast.append(res.objective)
-                gaps.append(res.gap)
-                iters.append(res.iterations)
+                gaps.append(max(res.gap, res_c.gap))
+                iters.append(max(res.iterations, res_c.iterations))
+                rel_c.append(abs(res_c.objective - res.objective) / max(abs(res.objective), 1e-300))
             fast_ms = 1e3 * statistics.median(times)
+            compiled_ms = 1e3 * statistics.median(times_c)
 
             if any(d0 <= d and k0 <= k for d0, k0 in exceeded):
                 d0, k0 = next((d0, k0) for d0, k0 in exceeded if d0 <= d and k0 <= k)
@@ -379,12 +398,16 @@ def run_fusion_bench(
                     objective=objective,
                     problems=problems,
                     fast_median_ms=fast_ms,
+                    compiled_median_ms=compiled_ms,
+                    compiled_speedup=fast_ms / max(compiled_ms, 1e-12),
+                    compiled_rel_diff_max=max(rel_c),
                     fast_max_iterations=max(iters),
                     fast_max_gap=max(gaps),
                     cvxpy_status=outcome["status"],
                     cvxpy_solved=len(solved),
                     cvxpy_median_ms=cvx_ms,
                     ratio=None if cvx_ms is None else cvx_ms / max(fast_ms, 1e-12),
+                    compiled_ratio=None if cvx_ms is None else cvx_ms / max(compiled_ms, 1e-12),
                     rel_diff_max=rel,
                     cvxpy_detail=outcome["detail"],
                 )
@@ -402,8 +425,24 @@ def render_fusion_table(rows: Sequence[FusionBenchRow], console: Console | None 
     m problems finished), ratio cvxpy/fast, max |f_fast − f_cvxpy|/|f|, max fast gap, max fast iterations.
     """
     objective = rows[0]["objective"] if rows else "?"
-    table = Table(title=f"CO-DKF prior fusion: fast vs CVXPY/Clarabel ({objective})")
-    for name in ("d", "k", "fast median [ms]", "cvxpy median [ms]", "ratio", "|Δf|/|f|", "gap", "iters"):
+    table = Table(
+        title=f"CO-DKF prior fusion ({objective}): the fast solver on the numpy reference and on the compiled "
+        "core, vs CVXPY/Clarabel"
+    )
+    for name in (
+        "d",
+        "k",
+        "fast median [ms]",
+        "compiled median [ms]",
+        "reference / compiled",
+        "cvxpy median [ms]",
+        "cvxpy / fast",
+        "cvxpy / compiled",
+        "|Δf|/|f| cvxpy",
+        "|Δf|/|f| compiled",
+        "gap",
+        "iters",
+    ):
         table.add_column(name, justify="right")
     for r in rows:
         if r["cvxpy_median_ms"] is None:
@@ -416,9 +455,13 @@ def render_fusion_table(rows: Sequence[FusionBenchRow], console: Console | None 
             str(r["d"]),
             str(r["k"]),
             f"{r['fast_median_ms']:.2f}",
+            f"{r['compiled_median_ms']:.2f}",
+            f"{r['compiled_speedup']:.1f}×",
             cvx,
             "—" if r["ratio"] is None else f"{r['ratio']:.0f}×",
+            "—" if r["compiled_ratio"] is None else f"{r['compiled_ratio']:.0f}×",
             "—" if r["rel_diff_max"] is None else f"{r['rel_diff_max']:.1e}",
+            f"{r['compiled_rel_diff_max']:.1e}",
             f"{r['fast_max_gap']:.1e}",
             str(r["fast_max_iterations"]),
         )

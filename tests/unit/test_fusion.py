@@ -542,11 +542,13 @@ def test_bench_runs_and_compares(tmp_path: Path) -> None:
     for r in rows:
         assert r["cvxpy_status"] == "ok" and r["cvxpy_solved"] == 2
         assert r["fast_median_ms"] == pytest.approx(1.0)  # the injected clock ticks 1 ms per call
+        assert r["compiled_median_ms"] == pytest.approx(1.0) and r["compiled_ratio"] is not None
+        assert r["compiled_rel_diff_max"] <= 1e-12
         assert r["rel_diff_max"] is not None and r["rel_diff_max"] <= AGREE_RTOL
         assert r["cvxpy_median_ms"] is not None and r["ratio"] is not None
         assert r["fast_max_gap"] <= 1e-8
     table_out = io.StringIO()
-    render_fusion_table(rows, Console(file=table_out, width=140))
+    render_fusion_table(rows, Console(file=table_out, width=240))
     assert "fast median" in table_out.getvalue() and "trace_cov" in table_out.getvalue()
 
 
@@ -565,7 +567,7 @@ def test_bench_reports_timeouts_and_skips_larger_cells() -> None:
     assert status == {(4, 2): "timeout", (4, 3): "skipped", (8, 2): "skipped", (8, 3): "skipped"}
     assert all(r["cvxpy_median_ms"] is None and r["cvxpy_solved"] == 0 for r in rows)
     out = io.StringIO()
-    render_fusion_table(rows, Console(file=out, width=160))
+    render_fusion_table(rows, Console(file=out, width=240))
     assert "exceeded (timeout)" in out.getvalue() and "exceeded (skipped)" in out.getvalue()
 
 

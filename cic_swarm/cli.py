@@ -941,16 +941,27 @@ def bench_runtime(
     secure: Annotated[
         bool, typer.Option("--secure", help="Each run also over mutual TLS + access control, right after it.")
     ] = False,
+    evaders: Annotated[
+        int | None, typer.Option(min=1, help="Evaders of the ring (default: as many as herders).")
+    ] = None,
+    core: Annotated[
+        str, typer.Option(help="Comma-separated [core] backends, one row each: fast, reference.")
+    ] = "fast",
 ) -> None:
     """sim vs lockstep `up` (wall time, ratio, messages and bytes per second) and realtime lateness, 3/5/10 herders."""
     from cic_swarm.bench.runtime import run_runtime_bench
+    from cic_swarm.core.backend import BACKENDS
 
     def go() -> int:
         try:
             counts = tuple(int(v) for v in herders.split(","))
         except ValueError:
             raise ConfigError(f"--herders: expected comma-separated integers, got {herders!r}") from None
-        run_runtime_bench(counts, duration, console, repeat, secure)
+        cores = tuple(c.strip() for c in core.split(","))
+        bad = [c for c in cores if c not in BACKENDS]
+        if bad:
+            raise ConfigError(f"--core: unknown backend {bad[0]!r}; one of {', '.join(BACKENDS)}")
+        run_runtime_bench(counts, duration, console, repeat, secure, evaders=evaders, cores=cores)
         return 0
 
     _guard(go)

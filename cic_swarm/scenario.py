@@ -790,8 +790,6 @@ def _validate_scenario(s: Scenario) -> None:
         problems.add("duration_s", f"shorter than one control step dt_s={s.dt_s}")
     if s.herd.control != "individual" and s.herd.split_at_s is not None and s.herd.split_at_s >= s.duration_s:
         problems.add("herd.split_at_s", f"{s.herd.split_at_s} is not before duration_s={s.duration_s}")
-    if s.herd.control != "individual" and s.estimation is not None:
-        problems.add("estimation", f"not supported with herd.control = {s.herd.control!r} (yet)")
     x0, u0 = s.x0(), s.u0()
     dmin = np.min(np.linalg.norm(x0[:, None, :] - u0[None, :, :], axis=2))
     if dmin < 1e-6:

@@ -116,9 +116,13 @@ class HerderCore:
         self._lam_prev: dict[int, float] = {}
         self._last: tuple[Array, Array, Array, Array] | None = None  # udot, f, J_fx, J_fu of the last command
         self._own_fix: Array | None = None  # this round's measurement of the herder's own position
+        # the evader model the prediction linearises (for IC on every evader: the controller's own, shared)
+        self.herd_model = self.controller.model if isinstance(self.controller, IndividualIC) else None
         if self.cfg is not None:
-            if not isinstance(self.controller, IndividualIC):
-                raise ConfigError(f"{scenario.source}: estimation needs herd.control = 'individual'")
+            if (
+                self.herd_model is None
+            ):  # a centroid controller: predict the whole herd with the plant's model
+                self.herd_model = scenario.herd_model()
             self.est = shared_initial_estimate(scenario)
             self.meas_model = MeasurementModel(self.M, self.N, self.cfg.sensing_radius_m, self.cfg.R)
 
@@ -231,8 +235,12 @@ class HerderCore:
             udot: Array = ctl.velocities(truth[0], truth[1], t)
             return udot
         x_hat, u_hat = self.est.split(self.M)
-        assert isinstance(self.controller, IndividualIC)
-        out = self.controller.velocities_and_jacobians(x_hat, u_hat, t)
+        if isinstance(self.controller, IndividualIC):  # u̇ and the Jacobians from one linearisation
+            out = self.controller.velocities_and_jacobians(x_hat, u_hat, t)
+        else:  # a centroid controller on the estimate; the prediction needs the whole herd's Jacobians
+            assert self.herd_model is not None
+            udot_c = self.controller.velocities(x_hat, u_hat, t)
+            out = (udot_c, *self.core.evader_jacobians(self.herd_model, x_hat, u_hat))
         self._last = out
         return out[0]
 

@@ -19,26 +19,35 @@ from cic_swarm.scenario import Scenario, load_scenario, loads_scenario, scenario
 from cic_swarm.sim import run_sim
 
 
-def cic_ring_scenario(n: int, duration_s: float) -> str:
-    """A CIC scenario with n herders and n evaders (the paper's 5×5 for n = 5, a ring layout otherwise)."""
-    if n == 5:
+def cic_ring_scenario(
+    n: int, duration_s: float, evaders: int | None = None, *, core: str = "fast", name: str | None = None
+) -> str:
+    """A CIC scenario with n herders and ``evaders`` evaders (default n): the paper's 5×5 for 5 and 5, a ring
+    layout otherwise — evaders on a circle of radius 1.6 m, each with a target 25° further on a circle of
+    1.1 m, herders on a circle of 4 m between them. ``core`` is the scenario's ``[core] backend``."""
+    m = n if evaders is None else evaders
+    if n < 1 or m < 1:
+        raise ValueError(f"a ring needs at least one herder and one evader, got {n} and {m}")
+    core_table = ["[core]", f'backend = "{core}"']
+    if n == 5 and m == 5 and name is None:
         lines = scenario_text("paper-cic-5x5-inverse").splitlines()
         out = [
             f"duration_s = {duration_s}" if ln.startswith("duration_s") else ln
             for ln in lines
             if not ln.startswith("checkpoints_s")
         ]
-        return "\n".join(out) + "\n"
+        return "\n".join([*out, *core_table]) + "\n"
     parts = [
-        f'name = "cic-ring-{n}x{n}"',
+        f'name = "{name or f"cic-ring-{n}x{m}"}"',
         "seed = 0",
         f"duration_s = {duration_s}",
         "tolerance_m = 0.15",
         "[estimation]",
         'fusion = "trace_cov"',
+        *core_table,
     ]
-    for j in range(n):
-        a = 2 * math.pi * j / n
+    for j in range(m):
+        a = 2 * math.pi * j / m
         b = a + math.radians(25)
         parts += [
             "[[evaders]]",
@@ -58,20 +67,25 @@ def run_runtime_bench(
     console: Console | None = None,
     repeat: int = 1,
     secure: bool = False,
+    *,
+    evaders: int | None = None,
+    cores: tuple[str, ...] = ("fast",),
 ) -> list[dict[str, Any]]:
     """``repeat`` timed runs of each mode per herder count; the median run is reported — by wall time in
     lockstep, by missed commands in realtime; the upper median for an even count — and the lockstep cell shows
     the range over all runs. ``secure``: each run again over mutual TLS with access control (``up --secure``),
-    right after its plain twin, so both see the same machine load."""
+    right after its plain twin, so both see the same machine load. ``evaders``: the ring's evader count
+    (default: as many as herders); ``cores``: the ``[core] backend`` of each row (several: one row per backend
+    and herder count, in that order)."""
     if repeat < 1:
         raise ValueError(f"repeat must be >= 1, got {repeat}")
     console = console or Console()
     rows: list[dict[str, Any]] = []
     variants = ("tcp", "tls") if secure else ("tcp",)
     with tempfile.TemporaryDirectory(prefix="cic-bench-") as tmp:
-        for n in herder_counts:
-            path = Path(tmp) / f"cic-{n}.toml"
-            path.write_text(cic_ring_scenario(n, duration_s))
+        for n, core in ((n, c) for n in herder_counts for c in cores):
+            path = Path(tmp) / f"cic-{n}-{core}.toml"
+            path.write_text(cic_ring_scenario(n, duration_s, evaders, core=core))
             sc = load_scenario(path)
             console.print(f"[bold]{n} herders[/bold]: sim …")
             sim = run_sim(loads_scenario(path.read_text(), path.name)).summary
@@ -83,6 +97,8 @@ def run_runtime_bench(
             by_variant: dict[str, dict[str, Any]] = {
                 v: {
                     "herders": n,
+                    "evaders": sc.M,
+                    "core": core,
                     "transport": v,
                     "sim_wall_s": sim["wall_time_s"],
                     "sim_rtf": sim["real_time_factor"],
@@ -99,7 +115,7 @@ def run_runtime_bench(
                             f"[bold]{n} herders[/bold]: up --mode {mode} over {v} ({r + 1}/{repeat}) …"
                         )
                         tls = certs if v == "tls" else None
-                        out = Path(tmp) / f"{n}-{mode}-{v}-{r}"
+                        out = Path(tmp) / f"{n}-{core}-{mode}-{v}-{r}"
                         runs[v].append(_up(path, sc, out, mode, count_traffic=False, tls_dir=tls))
                 for v in variants:
                     tls = certs if v == "tls" else None
@@ -153,7 +169,12 @@ def _cell(
             f"[bold]{n} herders[/bold]: up --mode lockstep over {row['transport']}, counting the traffic …"
         )
         counted = _up(
-            path, sc, tmp / f"{n}-counted-{row['transport']}", mode, count_traffic=True, tls_dir=tls_dir
+            path,
+            sc,
+            tmp / f"{n}-{row['core']}-counted-{row['transport']}",
+            mode,
+            count_traffic=True,
+            tls_dir=tls_dir,
         )
         traffic, traffic_wall = counted["traffic"], counted["wall_time_s"]
         row["ratio_lockstep_over_sim"] = wall / sim["wall_time_s"]
@@ -205,7 +226,8 @@ def _f(v: Any, fmt: str = ".1f") -> str:
 def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Table:
     t = Table(title=f"Runtime: sim vs processes over Zenoh (CIC, {duration_s:g} s simulated, loopback)")
     for c in (
-        "herders",
+        "herders × evaders",
+        "core",
         "link",
         "sim wall [s]",
         "lockstep wall [s]",
@@ -224,7 +246,8 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
     for r in rows:
         lk, rt = r["lockstep"], r["realtime"]
         t.add_row(
-            str(r["herders"]),
+            f"{r['herders']} × {r.get('evaders', r['herders'])}",
+            str(r.get("core", "fast")),
             r.get("transport", "tcp"),
             _f(r["sim_wall_s"], ".2f"),
             _f(lk["wall_s"], ".2f"),

@@ -50,6 +50,21 @@ def test_ring_scenarios_are_valid_and_the_paper_case_is_the_paper() -> None:
         sc = loads_scenario(cic_ring_scenario(n, 2.0), f"ring-{n}")
         assert sc.N == n and sc.M == n and sc.duration_s == 2.0 and sc.estimation is not None
     assert loads_scenario(cic_ring_scenario(5, 3.0), "p").name == "paper-cic-5x5-inverse"
+    ring = loads_scenario(cic_ring_scenario(20, 2.0, 10, core="reference"), "ring")
+    assert (ring.N, ring.M, ring.name, ring.core) == (20, 10, "cic-ring-20x10", "reference")
+    assert loads_scenario(cic_ring_scenario(5, 3.0, core="reference"), "p").core == "reference"
+    with pytest.raises(ValueError, match="at least one herder"):
+        cic_ring_scenario(3, 1.0, 0)
+
+
+def test_embedded_ring_scenario_is_the_generator_s() -> None:
+    """cic-ring-20x10 is what ``cic_ring_scenario(20, 30.0, 10)`` generates (kept in sync by this test)."""
+    from cic_swarm.scenario import load_scenario
+
+    embedded = load_scenario("cic-ring-20x10")
+    generated = loads_scenario(cic_ring_scenario(20, 30.0, 10), "gen")
+    assert embedded.evaders == generated.evaders and embedded.herders == generated.herders
+    assert (embedded.estimation, embedded.duration_s) == (generated.estimation, generated.duration_s)
 
 
 def test_repeat_must_be_positive() -> None:

@@ -218,6 +218,9 @@ class Supervisor:
 
     def start_children(self) -> None:
         c = self.cfg
+        # Load the scenario's core here first: on a fresh install the compiled kernels are built once, in this
+        # process, and written to numba's cache, so that the children load them instead of each compiling.
+        c.scenario.core_backend()
         # the world applies the overrides and serves the scenario it runs: the agents fetch that one
         sets = [a for o in c.overrides for a in ("--set", o)]
         self._spawn("world", ["world", c.scenario_ref, *self._common_args(), "--out", str(c.out_dir), *sets])

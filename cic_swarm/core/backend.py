@@ -230,7 +230,9 @@ class FastCore:
 
         self._k = kernels
         self._ref = ReferenceCore()
-        self.newton = fusion.NewtonKernels(self.simplex_qp, self.fusion_derivatives, self.fusion_value)
+        self.newton = fusion.NewtonKernels(
+            self.simplex_qp, self.fusion_derivatives, self.fusion_value, self.fusion_newton
+        )
         """The fusion's Newton evaluations, compiled (``trace_info`` has a closed form and needs none)."""
         self._packed: weakref.WeakKeyDictionary[HerdModel, tuple[tuple[Any, ...] | None]] = (
             weakref.WeakKeyDictionary()
@@ -339,6 +341,16 @@ class FastCore:
         """:func:`cic_swarm.core.fusion._derivatives` compiled (:func:`cic_swarm.core.kernels.fusion_derivatives`)."""
         value, g, H, gap, ok = _call(self._k.fusion_derivatives, S, lam, _OBJECTIVE_CODES[objective])
         return (value, g, H, gap) if ok else None
+
+    def fusion_newton(
+        self, S: Array, objective: str, lam0: Array, gap_tol: float, max_iter: int
+    ) -> tuple[Array, int, float, float] | None:
+        """:func:`cic_swarm.core.fusion._newton` from λ₀ compiled (:func:`cic_swarm.core.kernels.fusion_newton`);
+        None (the reference then solves it) when λ₀ is off the PD cone or a KKT matrix is singular."""
+        lam, iterations, value, gap, status = _call(
+            self._k.fusion_newton, S, _OBJECTIVE_CODES[objective], lam0, float(gap_tol), int(max_iter)
+        )
+        return None if status != 0 else (lam, int(iterations), float(value), float(gap))
 
     def fusion_value(self, S: Array, lam: Array, objective: str) -> float:
         """The natural f at λ (:func:`cic_swarm.core.kernels.fusion_value`), ±inf off the PD cone."""

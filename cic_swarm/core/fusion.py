@@ -74,6 +74,9 @@ Derivatives = Callable[
 ]
 """(S, λ, objective) → (f, g, H, gap) at λ, or None off the PD cone (:func:`_derivatives`)."""
 Value = Callable[[NDArray[np.float64], NDArray[np.float64], str], float]
+Newton = Callable[
+    [NDArray[np.float64], str, NDArray[np.float64], float, int], "tuple[Any, int, float, float] | None"
+]
 """(S, λ, objective) → the natural f at λ, ±inf off the PD cone (:func:`_natural_value` of :func:`_fused`)."""
 
 _potrf = scipy.linalg.lapack.dpotrf
@@ -513,6 +516,10 @@ class NewtonKernels:
     qp: QPSolver = _simplex_qp
     derivatives: Derivatives = _derivatives
     value: Value = _value
+    newton: Newton | None = None
+    """The whole iteration, (S, objective, λ₀, gap_tol, max_iter) → (λ, iterations, f, gap) as
+    :func:`_newton` returns them, or None to hand the problem to :func:`_newton` with the evaluations above
+    (a λ₀ off the PD cone, a singular KKT matrix); None here: :func:`_newton` always."""
 
 
 REFERENCE_KERNELS = NewtonKernels()
@@ -655,14 +662,23 @@ def _solve_fast(
         return _result(S, np.full(k, 1.0 / k), objective, 0, "fast")
     reps = S[[grp[0] for grp in groups]]
     m = len(groups)
-    der = None
-    if start is not None:  # the warm start, if its fused information is positive definite
-        w0 = _project_simplex(np.array([start[grp].sum() for grp in groups]))
-        der = (kernels or REFERENCE_KERNELS).derivatives(reps, w0, objective)
-    if der is None:
+    kern = kernels or REFERENCE_KERNELS
+    out = None
+    if kern.newton is not None:  # the whole iteration in one call (None: it hands back to the reference)
         w0 = np.full(m, 1.0 / m)
-        der = (kernels or REFERENCE_KERNELS).derivatives(reps, w0, objective)
-    w, iterations, value, gap = _newton(reps, objective, w0, gap_tol, max_iter, der, kernels)
+        if start is not None:
+            w0 = _project_simplex(np.array([start[grp].sum() for grp in groups]))
+        out = kern.newton(reps, objective, w0, gap_tol, max_iter)
+    if out is None:
+        der = None
+        if start is not None:  # the warm start, if its fused information is positive definite
+            w0 = _project_simplex(np.array([start[grp].sum() for grp in groups]))
+            der = kern.derivatives(reps, w0, objective)
+        if der is None:
+            w0 = np.full(m, 1.0 / m)
+            der = kern.derivatives(reps, w0, objective)
+        out = _newton(reps, objective, w0, gap_tol, max_iter, der, kernels)
+    w, iterations, value, gap = out
     if m == k:  # no identical priors: the last Newton evaluation is exactly at the returned λ
         return _result(S, w, objective, iterations, "fast", known=(value, gap))
     lam = np.zeros(k)

@@ -446,8 +446,8 @@ def _lu_solve(K: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
     return x, True
 
 
-@_kernel(_Tuple((_W1, nt.boolean))(_R2, _R1, _R1))
-def simplex_qp(H: np.ndarray, g: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, bool]:
+@_jit
+def _simplex_qp(H: np.ndarray, g: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, bool]:
     """(δ, ok): :func:`cic_swarm.core.fusion._simplex_qp`, the primal active-set QP of the Newton step.
 
     argmin_δ gᵀδ + ½ δᵀHδ  s.t.  1ᵀδ = 0,  λ + δ ≥ 0; each working set solves [[H_FF, 1], [1ᵀ, 0]] [p; ν] =
@@ -549,8 +549,11 @@ def _lower_inverse(L: np.ndarray) -> np.ndarray:
     return X
 
 
-@_kernel(_Tuple((nt.float64, nt.boolean))(nt.Array(nt.float64, 3, "C", readonly=True), _R1, nt.int64))
-def fusion_value(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, bool]:
+_R3 = nt.Array(nt.float64, 3, "C", readonly=True)
+
+
+@_jit
+def _fusion_value(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, bool]:
     """(f, PD): :func:`cic_swarm.core.fusion._natural_value` of S(λ) — Tr S(λ)⁻¹ or log det S(λ)."""
     _, L, ok = _fused_cholesky(S, lam)
     if not ok:
@@ -569,12 +572,8 @@ def fusion_value(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float,
     return v, True
 
 
-@_kernel(
-    _Tuple((nt.float64, _W1, _W2, nt.float64, nt.boolean))(
-        nt.Array(nt.float64, 3, "C", readonly=True), _R1, nt.int64
-    )
-)
-def fusion_derivatives(
+@_jit
+def _fusion_derivatives(
     S: np.ndarray, lam: np.ndarray, objective: int
 ) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
     """(f, g, H, gap, PD): :func:`cic_swarm.core.fusion._derivatives` — the natural f, gradient and Hessian of
@@ -627,3 +626,109 @@ def fusion_derivatives(
         for m in range(k):
             H[j, m] = 0.5 * (Hm[j, m] + Hm[m, j])
     return value, g, H, gap, True
+
+
+_ARMIJO = 1e-4
+_GAP_HALVINGS = 30
+_ROUNDOFF = 64.0 * 2.220446049250313e-16
+
+
+@_jit
+def _simplex_point(lam: np.ndarray, t: float, step: np.ndarray) -> np.ndarray:
+    """clip(λ + t δ, 0) renormalised onto the simplex."""
+    trial: np.ndarray = np.maximum(lam + t * step, 0.0)
+    return trial / np.sum(trial)  # type: ignore[no-any-return]
+
+
+@_kernel(_Tuple((_W1, nt.int64, nt.float64, nt.float64, nt.int64))(_R3, nt.int64, _R1, nt.float64, nt.int64))
+def fusion_newton(
+    S: np.ndarray, objective: int, lam0: np.ndarray, gap_tol: float, max_iter: int
+) -> tuple[np.ndarray, int, float, float, int]:
+    """(λ, iterations, f, gap, status): :func:`cic_swarm.core.fusion._newton` from λ₀ in one compiled call.
+
+    Damped Newton on the simplex: each step the active-set QP of the quadratic model, Armijo backtracking in
+    the PD cone, and when f is flat at round-off along the step, steps judged by the gap; stop on the gap.
+    status 0: done; 1: S(λ₀) is not positive definite; 2: a KKT matrix was singular (the caller then runs the
+    reference, whose least-squares fallback handles it).
+    """
+    k = S.shape[0]
+    lam = lam0.copy()
+    value, g, H, gap, ok = _fusion_derivatives(S, lam, objective)
+    if not ok:
+        return lam, 0, 0.0, 0.0, 1
+    iterations = 0
+    while True:
+        if gap <= gap_tol * max(1.0, abs(value)) or iterations >= max_iter:
+            break
+        f = value if objective == TRACE_COV else -value
+        trH = 0.0
+        for j in range(k):
+            trH += H[j, j]
+        mu = 1e-12 * max(trH / k, 2.2250738585072014e-308)
+        gl = 0.0
+        for j in range(k):
+            gl += g[j] * lam[j]
+        g_c = g - gl
+        Hmu = H.copy()
+        for j in range(k):
+            Hmu[j, j] += mu
+        step, qp_ok = _simplex_qp(Hmu, g_c, lam)
+        if not qp_ok:
+            return lam, iterations, value, gap, 2
+        slope = 0.0
+        for j in range(k):
+            slope += g_c[j] * step[j]
+        if not slope < 0.0:
+            break
+        allowance = _ROUNDOFF * max(1.0, abs(f))
+        accepted = False
+        trial = lam
+        t = 1.0
+        while -t * slope > allowance:
+            trial = _simplex_point(lam, t, step)
+            v, pd = _fusion_value(S, trial, objective)
+            f_trial = (v if objective == TRACE_COV else -v) if pd else math.inf
+            if f_trial <= f + _ARMIJO * t * slope + allowance:
+                accepted = True
+                break
+            t *= 0.5
+        if accepted:
+            value_n, g_n, H_n, gap_n, ok_n = _fusion_derivatives(S, trial, objective)
+        else:
+            t = 1.0
+            ok_n = False
+            for _ in range(_GAP_HALVINGS):
+                trial = _simplex_point(lam, t, step)
+                value_n, g_n, H_n, gap_n, pd = _fusion_derivatives(S, trial, objective)
+                if pd and gap_n < gap:
+                    accepted = True
+                    ok_n = True
+                    break
+                t *= 0.5
+            if not accepted:
+                break
+        if not ok_n:
+            break
+        lam, value, g, H, gap = trial, value_n, g_n, H_n, gap_n
+        iterations += 1
+    return lam, iterations, value, gap, 0
+
+
+@_kernel(_Tuple((_W1, nt.boolean))(_R2, _R1, _R1))
+def simplex_qp(H: np.ndarray, g: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(δ, ok): :func:`cic_swarm.core.fusion._simplex_qp` (see :func:`_simplex_qp`)."""
+    return _simplex_qp(H, g, lam)
+
+
+@_kernel(_Tuple((nt.float64, nt.boolean))(_R3, _R1, nt.int64))
+def fusion_value(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, bool]:
+    """(f, PD): :func:`cic_swarm.core.fusion._natural_value` of S(λ) (see :func:`_fusion_value`)."""
+    return _fusion_value(S, lam, objective)
+
+
+@_kernel(_Tuple((nt.float64, _W1, _W2, nt.float64, nt.boolean))(_R3, _R1, nt.int64))
+def fusion_derivatives(
+    S: np.ndarray, lam: np.ndarray, objective: int
+) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
+    """(f, g, H, gap, PD): :func:`cic_swarm.core.fusion._derivatives` (see :func:`_fusion_derivatives`)."""
+    return _fusion_derivatives(S, lam, objective)

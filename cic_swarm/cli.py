@@ -1180,6 +1180,35 @@ def sweep(
     _guard(go)
 
 
+@bench_app.command("scale")
+def bench_scale(
+    herders: Annotated[str, typer.Option(help="Comma-separated herder counts N.")] = "3,5,10,20",
+    evaders: Annotated[str, typer.Option(help="Comma-separated evader counts M.")] = "5,20,50",
+    duration: Annotated[float, typer.Option(min=0.2, help="Simulated seconds per cell.")] = 2.0,
+    lockstep_up_to: Annotated[
+        int, typer.Option(min=0, help="Also run lockstep `up` for cells with N ≤ this (0: none).")
+    ] = 0,
+    figure: Annotated[Path | None, typer.Option(help="Write the figure (PNG) here.")] = None,
+) -> None:
+    """How the cost grows with N herders and M evaders: CPU per herder per round, bytes, messages, exponents."""
+    from cic_swarm.bench.scale import run_scale_bench
+
+    def go() -> int:
+        try:
+            ns = tuple(int(v) for v in herders.split(","))
+            ms = tuple(int(v) for v in evaders.split(","))
+        except ValueError:
+            raise ConfigError(
+                f"--herders/--evaders: expected comma-separated integers, got {herders!r} / {evaders!r}"
+            ) from None
+        if min(ns) < 1 or min(ms) < 1:
+            raise ConfigError("--herders/--evaders: counts must be >= 1")
+        run_scale_bench(ns, ms, duration, lockstep_up_to=lockstep_up_to, console=console, figure=figure)
+        return 0
+
+    _guard(go)
+
+
 def main() -> None:
     """Console-script entry point."""
     try:

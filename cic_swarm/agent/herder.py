@@ -16,6 +16,7 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
+from cic_swarm.core.backend import StretchPlan
 from cic_swarm.core.estimator import (
     EstimateState,
     MeasurementModel,
@@ -277,6 +278,9 @@ class HerderCore:
         ``t`` is the time of step k (the tick's); later steps are at j·dt. Also returns the estimate as it
         was at step ``keep_at`` (k <= keep_at <= k+steps), if asked (the next round's prior).
         """
+        fused = self._fused_plan(k, steps, t, keep_at)
+        if fused is not None:
+            return fused
         rows: list[Array] = []
         kept = None
         for j in range(k, k + steps):
@@ -289,6 +293,37 @@ class HerderCore:
         if keep_at == k + steps:
             kept = self.est
         return rows, kept
+
+    def _fused_plan(
+        self, k: int, steps: int, t: float, keep_at: int | None
+    ) -> tuple[list[Array], EstimateState | None] | None:
+        """:meth:`plan` of an estimating IC herder as one call of the core (:meth:`CoreBackend.ic_plan`: the
+        same steps, compiled), or None when the core has no such path (the steps then run one by one)."""
+        ctl = self.controller
+        if self.est is None or self.cfg is None or self.cfg.linearisation != "known_input":
+            return None
+        if not isinstance(ctl, IndividualIC) or steps < 1:
+            return None
+        x_hat = self.est.split(self.M)[0]
+        refs = [ctl.goal.outputs(x_hat, t if j == k else j * self.dt)[1:] for j in range(k, k + steps)]
+        ff = None
+        if ctl.gains.feedforward:
+            ff = np.array([(ctl.gains.F1 * xd + xdd).reshape(-1) for _, xd, xdd in refs])
+        plan = StretchPlan(
+            self.est,
+            np.array([r[0] for r in refs]),
+            np.array([r[1] for r in refs]),
+            ff,
+            self.i,
+            self.dt,
+            self.cfg.Q,
+            -1 if keep_at is None else keep_at - k,
+        )
+        out = self.core.ic_plan(ctl.model, ctl.gains, plan)
+        if out is None:
+            return None
+        self.est, self._last = out.est, None
+        return list(out.rows), out.kept
 
     def predict_through(self, k_from: int, k_to: int) -> None:
         """Command and predict through steps k_from … k_to-1 whose ticks never came (estimating only)."""

@@ -31,7 +31,16 @@ from cic_swarm.core.fusion import FusionResult
 from cic_swarm.core.kalman import FloatArray, InfoPair
 from cic_swarm.core.models import Array, ExponentialModel, HerdModel, InverseModel
 
-__all__ = ["BACKENDS", "CoreBackend", "FastCore", "PackedHerd", "ReferenceCore", "core_backend"]
+__all__ = [
+    "BACKENDS",
+    "CoreBackend",
+    "FastCore",
+    "PackedHerd",
+    "ReferenceCore",
+    "StretchPlan",
+    "StretchResult",
+    "core_backend",
+]
 
 
 class CoreBackend(Protocol):
@@ -98,6 +107,37 @@ class CoreBackend(Protocol):
         """(ξ̂, P̂, fusion): :func:`cic_swarm.core.kalman.codkf_update`."""
         ...
 
+    def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
+        """A herder's stretch of control steps in one call (IC on the estimate, then the known-input
+        prediction, per step), or None: then the caller runs the steps one by one (the reference always)."""
+        ...
+
+
+@dataclass(frozen=True)
+class StretchPlan:
+    """The inputs of :meth:`CoreBackend.ic_plan`: the estimate at the first step, the references of every
+    step ((steps, M, 2) each; feed-forward F1 ẋ* + ẍ* (steps, 2M) or None), the herder's id, T, Q, and the
+    step (0 … steps) whose estimate to keep (−1: none)."""
+
+    est: EstimateState
+    x_ref: Array
+    xd_ref: Array
+    ff: Array | None
+    own: int
+    dt: float
+    Q: float
+    keep_at: int = -1
+
+
+@dataclass(frozen=True)
+class StretchResult:
+    """The outputs of :meth:`CoreBackend.ic_plan`: the own commands (steps, 2), the estimate at the end of the
+    stretch and the one kept (None if none was asked for)."""
+
+    rows: Array
+    est: EstimateState
+    kept: EstimateState | None
+
 
 @dataclass(frozen=True)
 class ReferenceCore:
@@ -151,6 +191,9 @@ class ReferenceCore:
         validate: bool = True,
     ) -> tuple[FloatArray, FloatArray, FusionResult]:
         return kalman.codkf_update(pairs, objective, solver, lam0, ids, validate=validate)
+
+    def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
+        return None  # the steps one by one: the reference functions
 
 
 @dataclass(frozen=True)
@@ -231,7 +274,12 @@ class FastCore:
         self._k = kernels
         self._ref = ReferenceCore()
         self.newton = fusion.NewtonKernels(
-            self.simplex_qp, self.fusion_derivatives, self.fusion_value, self.fusion_newton
+            self.simplex_qp,
+            self.fusion_derivatives,
+            self.fusion_value,
+            self.identical_groups,
+            self.fusion_derivatives,
+            self.fusion_newton,
         )
         """The fusion's Newton evaluations, compiled (``trace_info`` has a closed form and needs none)."""
         self._packed: weakref.WeakKeyDictionary[HerdModel, tuple[tuple[Any, ...] | None]] = (
@@ -341,6 +389,45 @@ class FastCore:
         """:func:`cic_swarm.core.fusion._derivatives` compiled (:func:`cic_swarm.core.kernels.fusion_derivatives`)."""
         value, g, H, gap, ok = _call(self._k.fusion_derivatives, S, lam, _OBJECTIVE_CODES[objective])
         return (value, g, H, gap) if ok else None
+
+    def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
+        """:func:`cic_swarm.core.kernels.herder_plan`; None for a herd without kernel, or when a step needs
+        the reference's fallback (J_u J_uᵀ + λI not PD) or error (a non-finite prediction)."""
+        herd = self._herd(model)
+        if herd is None:
+            return None
+        ff = plan.ff if plan.ff is not None else np.zeros((plan.x_ref.shape[0], 2 * model.M))
+        rows, xi, P, kxi, kP, status = _call(
+            self._k.herder_plan,
+            plan.est.xi,
+            plan.est.P,
+            model.M,
+            *herd,
+            plan.x_ref,
+            plan.xd_ref,
+            ff,
+            plan.ff is not None,
+            gains.F1,
+            gains.F2,
+            gains.damping,
+            gains.v_max,
+            float(plan.dt),
+            float(plan.Q),
+            int(plan.own),
+            int(plan.keep_at),
+        )
+        if status != 0:
+            return None
+        kept = None if plan.keep_at < 0 else EstimateState(kxi, kP)
+        return StretchResult(rows, EstimateState(xi, P), kept)
+
+    def identical_groups(self, S: Array) -> list[list[int]]:
+        """:func:`cic_swarm.core.fusion._identical_groups` compiled (:func:`cic_swarm.core.kernels.identical_groups`)."""
+        label = _call(self._k.identical_groups, S, fusion.TIE_RTOL).tolist()
+        groups: list[list[int]] = [[] for _ in range(max(label) + 1)]
+        for j, g in enumerate(label):
+            groups[g].append(j)
+        return groups
 
     def fusion_newton(
         self, S: Array, objective: str, lam0: Array, gap_tol: float, max_iter: int

@@ -406,8 +406,10 @@ def _result(
     iterations: int,
     solver: str,
     known: tuple[float, float] | None = None,
+    first_order: Derivatives | None = None,
 ) -> FusionResult:
-    """Assemble a FusionResult at λ; ``known`` = (f, gap) already evaluated exactly at this very λ."""
+    """Assemble a FusionResult at λ; ``known`` = (f, gap) already evaluated exactly at this very λ;
+    ``first_order`` evaluates (f, ·, ·, gap) at λ otherwise (None: :func:`_first_order`)."""
     if known is None:
         lam = np.clip(lam, 0.0, None)
         lam = lam / float(np.sum(lam))
@@ -418,6 +420,11 @@ def _result(
         if _cholesky(S_fused) is None:
             raise FusionError(f"the fused information is not positive definite (S_stack shape {S.shape})")
         value, gap = _natural_value(S_fused, objective), _gap(S, lam, objective)
+    elif first_order is not None:  # an injected evaluation of the same f and gap
+        der = first_order(S, lam, objective)
+        if der is None:
+            raise FusionError(f"the fused information is not positive definite (S_stack shape {S.shape})")
+        value, gap = der[0], der[3]
     else:  # f and the gap from one factorisation of S(λ) (the very values _natural_value and _gap give)
         first = _first_order(S, lam, objective)
         if first is None:
@@ -516,6 +523,11 @@ class NewtonKernels:
     qp: QPSolver = _simplex_qp
     derivatives: Derivatives = _derivatives
     value: Value = _value
+    groups: Callable[[Array], list[list[int]]] | None = None
+    """The identical priors' groups (:func:`_identical_groups`; None: that one)."""
+    first_order: Derivatives | None = None
+    """(S, λ, objective) → (f, ·, ·, gap) at a returned λ that the iteration did not end on (identical priors
+    shared out); None: :func:`_first_order` (the reference's own evaluation)."""
     newton: Newton | None = None
     """The whole iteration, (S, objective, λ₀, gap_tol, max_iter) → (λ, iterations, f, gap) as
     :func:`_newton` returns them, or None to hand the problem to :func:`_newton` with the evaluations above
@@ -657,12 +669,12 @@ def _solve_fast(
         return _result(S, np.ones(1), objective, 0, "fast")
     if objective == "trace_info":
         return _result(S, _select_trace_info(S), objective, 0, "fast")
-    groups = _identical_groups(S)
+    kern = kernels or REFERENCE_KERNELS
+    groups = (kern.groups or _identical_groups)(S)
     if len(groups) == 1:
-        return _result(S, np.full(k, 1.0 / k), objective, 0, "fast")
+        return _result(S, np.full(k, 1.0 / k), objective, 0, "fast", first_order=kern.first_order)
     reps = S[[grp[0] for grp in groups]]
     m = len(groups)
-    kern = kernels or REFERENCE_KERNELS
     out = None
     if kern.newton is not None:  # the whole iteration in one call (None: it hands back to the reference)
         w0 = np.full(m, 1.0 / m)
@@ -684,7 +696,7 @@ def _solve_fast(
     lam = np.zeros(k)
     for wi, grp in zip(w, groups, strict=True):
         lam[grp] = wi / len(grp)
-    return _result(S, lam, objective, iterations, "fast")
+    return _result(S, lam, objective, iterations, "fast", first_order=kern.first_order)
 
 
 # --------------------------------------------------------------------------------------------------------

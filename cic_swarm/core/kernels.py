@@ -164,8 +164,8 @@ def herd_velocity(
     return g
 
 
-@_kernel(_Tuple((_W1, _W2, _W2))(*_HERD))
-def herd_linearise(
+@_jit
+def _herd_linearise(
     x: np.ndarray,
     u: np.ndarray,
     kind: np.ndarray,
@@ -308,12 +308,8 @@ def clip_speeds(udot: np.ndarray, v_max: float) -> np.ndarray:
     return _clip(udot, v_max)
 
 
-@_kernel(
-    _Tuple((_W2, nt.boolean))(
-        _R1, _R2, _R2, _R2, _R2, _R1, _R1, nt.boolean, nt.float64, nt.float64, nt.float64, nt.float64
-    )
-)
-def ic_law(
+@_jit
+def _ic_law(
     f: np.ndarray,
     Jfx: np.ndarray,
     Ju: np.ndarray,
@@ -362,8 +358,8 @@ def ic_law(
     return _clip(udot, v_max), ok
 
 
-@_kernel(_Tuple((_W1, _W2, nt.boolean))(_R1, _R2, _R1, _R2, _R2, _R2, nt.float64, nt.float64))
-def predict_known_input(
+@_jit
+def _predict_known_input(
     xi: np.ndarray,
     P: np.ndarray,
     f: np.ndarray,
@@ -732,3 +728,191 @@ def fusion_derivatives(
 ) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
     """(f, g, H, gap, PD): :func:`cic_swarm.core.fusion._derivatives` (see :func:`_fusion_derivatives`)."""
     return _fusion_derivatives(S, lam, objective)
+
+
+@_kernel(_Tuple((_W1, _W2, _W2))(*_HERD))
+def herd_linearise(
+    x: np.ndarray,
+    u: np.ndarray,
+    kind: np.ndarray,
+    theta: np.ndarray,
+    beta: np.ndarray,
+    tau2: np.ndarray,
+    sigma2: np.ndarray,
+    sat_a: float,
+    has_cohesion: bool,
+    c: float,
+    c_r: float,
+    c_a: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """f, ∂f/∂x, ∂f/∂u: :func:`cic_swarm.core.models.evader_jacobians` (see :func:`_herd_linearise`)."""
+    return _herd_linearise(x, u, kind, theta, beta, tau2, sigma2, sat_a, has_cohesion, c, c_r, c_a)
+
+
+@_kernel(
+    _Tuple((_W2, nt.boolean))(
+        _R1, _R2, _R2, _R2, _R2, _R1, _R1, nt.boolean, nt.float64, nt.float64, nt.float64, nt.float64
+    )
+)
+def ic_law(
+    f: np.ndarray,
+    Jfx: np.ndarray,
+    Ju: np.ndarray,
+    x: np.ndarray,
+    x_ref: np.ndarray,
+    xd_ref: np.ndarray,
+    ff: np.ndarray,
+    use_ff: bool,
+    F1: float,
+    F2: float,
+    damping: float,
+    v_max: float,
+) -> tuple[np.ndarray, bool]:
+    """(u̇, ok): :func:`cic_swarm.core.control.ic_law_from_jacobians` (see :func:`_ic_law`)."""
+    return _ic_law(f, Jfx, Ju, x, x_ref, xd_ref, ff, use_ff, F1, F2, damping, v_max)
+
+
+@_kernel(_Tuple((_W1, _W2, nt.boolean))(_R1, _R2, _R1, _R2, _R2, _R2, nt.float64, nt.float64))
+def predict_known_input(
+    xi: np.ndarray,
+    P: np.ndarray,
+    f: np.ndarray,
+    udot: np.ndarray,
+    Jfx: np.ndarray,
+    Jfu: np.ndarray,
+    dt: float,
+    Q: float,
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(ξ̄, P̄, finite): :func:`cic_swarm.core.estimator.predict` (see :func:`_predict_known_input`)."""
+    return _predict_known_input(xi, P, f, udot, Jfx, Jfu, dt, Q)
+
+
+_R3H = nt.Array(nt.float64, 3, "C", readonly=True)
+
+
+@_kernel(
+    _Tuple((_W2, _W1, _W2, _W1, _W2, nt.int64))(
+        _R1,
+        _R2,
+        nt.int64,
+        _I1,
+        _R1,
+        _R1,
+        _R1,
+        _R1,
+        nt.float64,
+        nt.boolean,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        _R3H,
+        _R3H,
+        _R2,
+        nt.boolean,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.float64,
+        nt.int64,
+        nt.int64,
+    )
+)
+def herder_plan(
+    xi: np.ndarray,
+    P: np.ndarray,
+    M: int,
+    kind: np.ndarray,
+    theta: np.ndarray,
+    beta: np.ndarray,
+    tau2: np.ndarray,
+    sigma2: np.ndarray,
+    sat_a: float,
+    has_cohesion: bool,
+    c: float,
+    c_r: float,
+    c_a: float,
+    x_ref: np.ndarray,
+    xd_ref: np.ndarray,
+    ff: np.ndarray,
+    use_ff: bool,
+    F1: float,
+    F2: float,
+    damping: float,
+    v_max: float,
+    dt: float,
+    Q: float,
+    own: int,
+    keep_at: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """A herder's control steps of one stretch in one call: per step IC on the estimate, then the prediction
+    with that u̇ as a known input — what ``HerderCore.plan`` does step by step (:func:`_herd_linearise`,
+    :func:`_ic_law`, :func:`_predict_known_input` in turn, the same arithmetic).
+
+    x_ref, xd_ref (steps, M, 2) and ff (steps, 2M) are the references (and feed-forward) of each step.
+    Returns (own rows (steps, 2), ξ, P at the end, ξ, P at step ``keep_at`` (0 ≤ keep_at ≤ steps; −1: none),
+    status): status 0 ok, 1 a step's J_u J_uᵀ + λI is not PD, 2 a prediction is not finite — then nothing
+    is to be used and the caller runs the steps one by one (the reference's fallbacks and errors).
+    """
+    steps = x_ref.shape[0]
+    rows = np.empty((steps, 2))
+    cur_xi = xi.copy()
+    cur_P = P.copy()
+    kept_xi = cur_xi
+    kept_P = cur_P
+    for j in range(steps):
+        if j == keep_at:
+            kept_xi, kept_P = cur_xi, cur_P
+        x = cur_xi[: 2 * M].reshape(M, 2)
+        u = cur_xi[2 * M :].reshape(-1, 2)
+        f, Jfx, Ju = _herd_linearise(x, u, kind, theta, beta, tau2, sigma2, sat_a, has_cohesion, c, c_r, c_a)
+        udot, ok = _ic_law(
+            f, Jfx, Ju, x, x_ref[j], xd_ref[j].reshape(-1), ff[j], use_ff, F1, F2, damping, v_max
+        )
+        if not ok:
+            return rows, cur_xi, cur_P, kept_xi, kept_P, 1
+        rows[j, 0] = udot[own, 0]
+        rows[j, 1] = udot[own, 1]
+        cur_xi, cur_P, finite = _predict_known_input(cur_xi, cur_P, f, udot, Jfx, Ju, dt, Q)
+        if not finite:
+            return rows, cur_xi, cur_P, kept_xi, kept_P, 2
+    if keep_at == steps:
+        kept_xi, kept_P = cur_xi, cur_P
+    return rows, cur_xi, cur_P, kept_xi, kept_P, 0
+
+
+@_kernel(_I1.copy(readonly=False)(_R3, nt.float64))
+def identical_groups(S: np.ndarray, rtol: float) -> np.ndarray:
+    """The group of each prior (k,), groups numbered in order of first appearance:
+    :func:`cic_swarm.core.fusion._identical_groups` — S_j joins the first group whose first member S_r has
+    ‖S_j − S_r‖_F ≤ rtol · max(‖S_j‖_F, ‖S_r‖_F)."""
+    k, d, _ = S.shape
+    norms = np.empty(k)
+    for j in range(k):
+        t = 0.0
+        for a in range(d):
+            for b in range(d):
+                t += S[j, a, b] * S[j, a, b]
+        norms[j] = math.sqrt(t)
+    label = np.full(k, -1, dtype=np.int64)
+    reps = np.empty(k, dtype=np.int64)
+    n = 0
+    for j in range(k):
+        for g in range(n):
+            r = reps[g]
+            tol = rtol * max(norms[j], norms[r])
+            if abs(norms[j] - norms[r]) <= 2.0 * tol:
+                t = 0.0
+                for a in range(d):
+                    for b in range(d):
+                        e = S[j, a, b] - S[r, a, b]
+                        t += e * e
+                if math.sqrt(t) <= tol:
+                    label[j] = g
+                    break
+        if label[j] < 0:
+            reps[n] = j
+            label[j] = n
+            n += 1
+    return label

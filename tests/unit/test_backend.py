@@ -224,3 +224,35 @@ def test_fusion_value_off_the_cone_and_singular_fallbacks() -> None:
     H = np.zeros((2, 2))  # a singular KKT matrix: the reference's least-squares fallback
     g, lam = np.array([1.0, -1.0]), np.array([0.5, 0.5])
     assert np.array_equal(FAST.simplex_qp(H, g, lam), fusion._simplex_qp(H, g, lam))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("name", ["paper-cic-5x5-inverse", "paper-cic-5x5-exponential"])
+@pytest.mark.parametrize("feedforward", [False, True])
+def test_fused_plan_equals_the_steps_one_by_one(name: str, feedforward: bool) -> None:
+    """HerderCore.plan through FastCore.ic_plan (one compiled call per stretch) against the same steps run
+    one by one on the reference core: the own commands, the estimate at the end and the kept one."""
+    from cic_swarm.agent.herder import HerderCore
+
+    base = load_scenario(name)
+    control = dataclasses.replace(base.control, feedforward=feedforward)
+    fast_core = HerderCore(dataclasses.replace(base, control=control, core="fast"), 2)
+    ref_core = HerderCore(dataclasses.replace(base, control=control, core="reference"), 2)
+    for k in (0, 10, 20):
+        rows_f, kept_f = fast_core.plan(k, 10, k * base.dt_s, keep_at=k + 10)
+        rows_r, kept_r = ref_core.plan(k, 10, k * base.dt_s, keep_at=k + 10)
+        assert close(np.array(rows_f), np.array(rows_r))
+        assert kept_f is not None and kept_r is not None
+        assert close(kept_f.xi, kept_r.xi) and close(kept_f.P, kept_r.P)
+        assert fast_core.est is not None and ref_core.est is not None
+        assert close(fast_core.est.xi, ref_core.est.xi) and close(fast_core.est.P, ref_core.est.P)
+    rows_f, kept_f = fast_core.plan(30, 4, 0.3, keep_at=31)
+    rows_r, kept_r = ref_core.plan(30, 4, 0.3, keep_at=31)
+    assert len(rows_f) == 4 and kept_f is not None and kept_r is not None and close(kept_f.P, kept_r.P)
+    assert fast_core.plan(34, 2, 0.34)[1] is None
+    assert fast_core._fused_plan(36, 3, 0.36, None) is not None  # the compiled stretch did run
+    assert ref_core._fused_plan(36, 3, 0.36, None) is None
+
+
+def test_reference_core_has_no_fused_plan() -> None:
+    sc = load_scenario("paper-cic-5x5-inverse")
+    assert REF.ic_plan(sc.herd_model(), sc.gains(), None) is None  # type: ignore[arg-type]

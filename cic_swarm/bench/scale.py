@@ -2,8 +2,10 @@
 
 For every (N, M) of a grid it runs the ring scenario of :func:`cic_swarm.bench.runtime.cic_ring_scenario`
 (N herders around M inverse evaders, every herder estimating all d = 2M + 2N coordinates) in ``sim`` for a few
-simulated seconds, and measures — per herder and per communication round, in CPU time — the prediction (the
-round's control steps), the IC law with its Jacobians (the same steps) and the fusion update; the bytes of one
+simulated seconds, and measures — per herder and per communication round, in CPU time — the round's control
+steps as the run does them (IC and prediction, one compiled call per stretch) and the fusion update; then,
+at the run's final estimate, one IC step (Jacobians + law) and one prediction on their own (medians of
+repeated calls, times the steps of a round), to split the control steps' cost; the bytes of one
 information pair on the wire (an encoded ``Info`` message: d(d+1) + 2d floats); the messages per simulated
 second; ``sim``'s real-time factor, and optionally lockstep ``up``'s. Then it fits the growth exponents: the
 per-herder costs against d (log–log least squares over the grid) and the whole team's CPU per simulated
@@ -39,10 +41,10 @@ class _Timer:
     """CPU seconds spent in the wrapped methods of every herder of a run, by phase."""
 
     cpu: Callable[[], float]
-    seconds: dict[str, float] = field(default_factory=lambda: {"predict": 0.0, "ic": 0.0, "fuse": 0.0})
+    seconds: dict[str, float] = field(default_factory=lambda: {"steps": 0.0, "fuse": 0.0})
 
     def wrap(self, core: HerderCore) -> None:
-        for attr, phase in (("predict", "predict"), ("command", "ic"), ("round_update", "fuse")):
+        for attr, phase in (("plan", "steps"), ("predict_through", "steps"), ("round_update", "fuse")):
             inner = getattr(core, attr)
 
             def timed(*a: Any, _inner: Any = inner, _phase: str = phase, **kw: Any) -> Any:
@@ -83,12 +85,15 @@ def measure_cell(
     assert sc.estimation is not None
     rounds = max(1, round(sc.duration_s / sc.estimation.comm_period_s))
     per = {k: 1e3 * v / (n * rounds) for k, v in timer.seconds.items()}
+    steps_per_round = round(sc.estimation.comm_period_s / sc.dt_s)
+    ic_s, predict_s = _step_costs(swarm.agents[0].core)
     return {
         "herders": n,
         "evaders": m,
         "d": 2 * (n + m),
-        "predict_ms": per["predict"],
-        "ic_ms": per["ic"],
+        "steps_ms": per["steps"],
+        "predict_ms": 1e3 * predict_s * steps_per_round,
+        "ic_ms": 1e3 * ic_s * steps_per_round,
         "fuse_ms": per["fuse"],
         "herder_ms_per_round": sum(per.values()),
         "cpu_s_per_sim_s": used / sc.duration_s,
@@ -101,9 +106,44 @@ def measure_cell(
     }
 
 
+def _step_costs(core: HerderCore, min_total_s: float = 0.05) -> tuple[float, float]:
+    """Median CPU seconds of one IC step (Jacobians + law) and of one prediction on the herder's estimate."""
+    assert core.est is not None and core.herd_model is not None and core.cfg is not None
+    est, model, b = core.est, core.herd_model, core.core
+    x, u = est.split(core.M)
+    gains = core.scenario.gains()
+    x_ref = core.scenario.references().target
+    f, J_fx, J_u = b.evader_jacobians(model, x, u)
+    udot = b.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, np.zeros_like(x))
+
+    def ic() -> None:
+        f, J_fx, J_u = b.evader_jacobians(model, x, u)
+        b.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, np.zeros_like(x))
+
+    def predict() -> None:
+        b.predict(est, f, J_fx, J_u, udot, core.dt, core.cfg.Q if core.cfg else 0.0)
+
+    return _median_cpu(ic, min_total_s), _median_cpu(predict, min_total_s)
+
+
+def _median_cpu(fn: Callable[[], None], min_total_s: float) -> float:
+    samples: list[float] = []
+    spent = 0.0
+    while spent < min_total_s or len(samples) < 5:
+        t0 = time.process_time()
+        for _ in range(10):
+            fn()
+        dt = time.process_time() - t0
+        samples.append(dt / 10)
+        spent += dt
+    return float(np.median(samples))
+
+
 def growth_exponent(x: Sequence[float], y: Sequence[float]) -> float:
     """The slope b of log y = a + b log x by least squares (NaN with fewer than two distinct x)."""
-    lx, ly = np.log(np.asarray(x, dtype=float)), np.log(np.asarray(y, dtype=float))
+    xa, ya = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    keep = (xa > 0) & (ya > 0)
+    lx, ly = np.log(xa[keep]), np.log(ya[keep])
     if len(set(lx.tolist())) < 2:
         return math.nan
     return float(np.polyfit(lx, ly, 1)[0])
@@ -143,7 +183,10 @@ def run_scale_bench(
             row["lockstep_rtf"] = lockstep_rtf(n, m, duration_s) if n <= lockstep_up_to else None
             rows.append(row)
     d = [r["d"] for r in rows]
-    fits = {f"{k}_vs_d": growth_exponent(d, [r[f"{k}_ms"] for r in rows]) for k in ("predict", "ic", "fuse")}
+    fits = {
+        f"{k}_vs_d": growth_exponent(d, [r[f"{k}_ms"] for r in rows])
+        for k in ("predict", "ic", "steps", "fuse")
+    }
     m0 = min(evaders)
     small = [r for r in rows if r["evaders"] == m0]
     fits["team_cpu_vs_N"] = growth_exponent(
@@ -165,6 +208,7 @@ def render_scale_table(rows: list[dict[str, Any]], fits: dict[str, float], durat
         "N",
         "M",
         "d",
+        "steps (run) [ms]",
         "predict [ms]",
         "IC [ms]",
         "fuse [ms]",
@@ -181,6 +225,7 @@ def render_scale_table(rows: list[dict[str, Any]], fits: dict[str, float], durat
             str(r["herders"]),
             str(r["evaders"]),
             str(r["d"]),
+            f"{r['steps_ms']:.2f}",
             f"{r['predict_ms']:.2f}",
             f"{r['ic_ms']:.2f}",
             f"{r['fuse_ms']:.2f}",
@@ -205,7 +250,12 @@ def draw_scale_figure(rows: list[dict[str, Any]], fits: dict[str, float], path: 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
     d = np.array([r["d"] for r in rows])
     order = np.argsort(d)
-    for key, label in (("predict", "predict"), ("ic", "IC + Jacobians"), ("fuse", "fusion update")):
+    for key, label in (
+        ("predict", "predict (10 steps)"),
+        ("ic", "IC + Jacobians (10 steps)"),
+        ("steps", "control steps as run (fused)"),
+        ("fuse", "fusion update"),
+    ):
         y = np.array([r[f"{key}_ms"] for r in rows])
         a.loglog(d[order], y[order], "o-", label=f"{label} (exponent {fits[f'{key}_vs_d']:.2f})")
     a.set_xlabel("state dimension d = 2M + 2N")

@@ -37,7 +37,8 @@ def test_a_tiny_grid_runs_and_draws(tmp_path: Path) -> None:
         (3, 2, 10),
     ]
     for r in rows:
-        assert r["predict_ms"] > 0 and r["ic_ms"] > 0 and r["fuse_ms"] > 0 and r["messages_per_sim_s"] > 0
+        assert r["predict_ms"] > 0 and r["ic_ms"] > 0 and r["steps_ms"] > 0 and r["fuse_ms"] > 0
+        assert r["messages_per_sim_s"] > 0
         assert r["lockstep_rtf"] is None
-    assert set(out["fits"]) == {"predict_vs_d", "ic_vs_d", "fuse_vs_d", "team_cpu_vs_N"}
+    assert set(out["fits"]) == {"predict_vs_d", "ic_vs_d", "steps_vs_d", "fuse_vs_d", "team_cpu_vs_N"}
     assert (tmp_path / "s.png").stat().st_size > 10_000

@@ -1189,6 +1189,7 @@ def bench_scale(
         int, typer.Option(min=0, help="Also run lockstep `up` for cells with N ≤ this (0: none).")
     ] = 0,
     figure: Annotated[Path | None, typer.Option(help="Write the figure (PNG) here.")] = None,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the results (JSON) here.")] = None,
 ) -> None:
     """How the cost grows with N herders and M evaders: CPU per herder per round, bytes, messages, exponents."""
     from cic_swarm.bench.scale import run_scale_bench
@@ -1203,7 +1204,15 @@ def bench_scale(
             ) from None
         if min(ns) < 1 or min(ms) < 1:
             raise ConfigError("--herders/--evaders: counts must be >= 1")
-        run_scale_bench(ns, ms, duration, lockstep_up_to=lockstep_up_to, console=console, figure=figure)
+        run_scale_bench(
+            ns,
+            ms,
+            duration,
+            lockstep_up_to=lockstep_up_to,
+            console=console,
+            figure=figure,
+            json_path=json_out,
+        )
         return 0
 
     _guard(go)

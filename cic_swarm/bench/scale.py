@@ -14,6 +14,7 @@ second against N at the smallest herd, and draws them (a PNG).
 
 from __future__ import annotations
 
+import json
 import math
 import tempfile
 import time
@@ -171,9 +172,10 @@ def run_scale_bench(
     lockstep_up_to: int = 0,
     console: Console | None = None,
     figure: Path | None = None,
+    json_path: Path | None = None,
 ) -> dict[str, Any]:
     """Every (N, M) cell in ``sim`` (and lockstep ``up`` for N ≤ ``lockstep_up_to``), the fitted exponents,
-    the table, and the figure (written to ``figure`` when given)."""
+    the table, the figure (written to ``figure`` when given) and the results as JSON (to ``json_path``)."""
     console = console or Console()
     rows = []
     for n in herders:
@@ -193,10 +195,14 @@ def run_scale_bench(
         [r["herders"] for r in small], [r["cpu_s_per_sim_s"] for r in small]
     )
     console.print(render_scale_table(rows, fits, duration_s))
+    out = {"rows": rows, "fits": fits, "duration_s": duration_s}
     if figure is not None:
         draw_scale_figure(rows, fits, figure)
         console.print(f"wrote {figure}")
-    return {"rows": rows, "fits": fits, "duration_s": duration_s}
+    if json_path is not None:
+        json_path.write_text(json.dumps(out, indent=1))
+        console.print(f"wrote {json_path}")
+    return out
 
 
 def render_scale_table(rows: list[dict[str, Any]], fits: dict[str, float], duration_s: float) -> Table:
@@ -216,6 +222,7 @@ def render_scale_table(rows: list[dict[str, Any]], fits: dict[str, float], durat
         "msgs / sim s",
         "pairs KiB / sim s",
         "neighbours",
+        "team CPU / sim s [s]",
         "sim × real time",
         "lockstep × real time",
     ):
@@ -233,6 +240,7 @@ def render_scale_table(rows: list[dict[str, Any]], fits: dict[str, float], durat
             f"{r['messages_per_sim_s']:.0f}",
             f"{r['info_bytes_per_sim_s'] / 1024:.0f}",
             f"{r['neighbours_mean']:.1f}",
+            f"{r['cpu_s_per_sim_s']:.2f}",
             f"{r['sim_rtf']:.2f}",
             "—" if r["lockstep_rtf"] is None else f"{r['lockstep_rtf']:.2f}",
         )
@@ -248,16 +256,21 @@ def draw_scale_figure(rows: list[dict[str, Any]], fits: dict[str, float], path: 
     import matplotlib.pyplot as plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
-    d = np.array([r["d"] for r in rows])
-    order = np.argsort(d)
-    for key, label in (
-        ("predict", "predict (10 steps)"),
-        ("ic", "IC + Jacobians (10 steps)"),
-        ("steps", "control steps as run (fused)"),
-        ("fuse", "fusion update"),
+    d = np.array([r["d"] for r in rows], dtype=float)
+    grid = np.geomspace(d.min(), d.max(), 20)
+    for key, label, marker in (
+        ("predict", "predict (10 steps)", "o"),
+        ("ic", "IC + Jacobians (10 steps)", "s"),
+        ("steps", "control steps as run (fused)", "^"),
+        ("fuse", "fusion update", "D"),
     ):
         y = np.array([r[f"{key}_ms"] for r in rows])
-        a.loglog(d[order], y[order], "o-", label=f"{label} (exponent {fits[f'{key}_vs_d']:.2f})")
+        slope = fits[f"{key}_vs_d"]
+        (line,) = a.loglog(d, y, marker, ls="none", label=f"{label}: exponent {slope:.2f}")
+        ok = y > 0
+        if ok.sum() >= 2 and math.isfinite(slope):
+            intercept = float(np.mean(np.log(y[ok]) - slope * np.log(d[ok])))
+            a.loglog(grid, np.exp(intercept) * grid**slope, "--", color=line.get_color(), lw=1)
     a.set_xlabel("state dimension d = 2M + 2N")
     a.set_ylabel("CPU per herder per round [ms]")
     a.grid(True, which="both", alpha=0.3)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import json
 import math
 from pathlib import Path
 
@@ -28,7 +29,14 @@ def test_info_bytes_grow_as_the_upper_triangles() -> None:
 
 
 def test_a_tiny_grid_runs_and_draws(tmp_path: Path) -> None:
-    out = run_scale_bench((2, 3), (1, 2), 0.3, console=Console(file=io.StringIO()), figure=tmp_path / "s.png")
+    out = run_scale_bench(
+        (2, 3),
+        (1, 2),
+        0.3,
+        console=Console(file=io.StringIO()),
+        figure=tmp_path / "s.png",
+        json_path=tmp_path / "s.json",
+    )
     rows = out["rows"]
     assert [(r["herders"], r["evaders"], r["d"]) for r in rows] == [
         (2, 1, 6),
@@ -42,3 +50,4 @@ def test_a_tiny_grid_runs_and_draws(tmp_path: Path) -> None:
         assert r["lockstep_rtf"] is None
     assert set(out["fits"]) == {"predict_vs_d", "ic_vs_d", "steps_vs_d", "fuse_vs_d", "team_cpu_vs_N"}
     assert (tmp_path / "s.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "s.json").read_text())["rows"][0]["d"] == 6

@@ -1184,7 +1184,7 @@ def sweep(
 def bench_scale(
     herders: Annotated[str, typer.Option(help="Comma-separated herder counts N.")] = "3,5,10,20",
     evaders: Annotated[str, typer.Option(help="Comma-separated evader counts M.")] = "5,20,50",
-    duration: Annotated[float, typer.Option(min=0.2, help="Simulated seconds per cell.")] = 2.0,
+    duration: Annotated[float, typer.Option(min=0.2, help="Simulated time per cell [s].")] = 2.0,
     lockstep_up_to: Annotated[
         int, typer.Option(min=0, help="Also run lockstep `up` for cells with N ≤ this (0: none).")
     ] = 0,

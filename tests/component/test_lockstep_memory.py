@@ -126,3 +126,19 @@ def test_lockstep_over_memory_bus_reproduces_sim(name: str, duration: float) -> 
     assert distributed["comm"]["rejected"] == 0
     assert distributed["runtime"]["missed_commands"] == 0
     assert_same_numbers(reference, distributed)
+
+
+def test_centroid_control_on_estimates_over_memory_bus_reproduces_sim() -> None:
+    """cic-massive-50x5 (centroid control on each herder's CO-DKF estimate, d = 110), shortened with the split
+    inside the run: lockstep over the in-memory bus equals sim on every summary number."""
+    lines = []
+    for line in short("cic-massive-50x5", 0.6).splitlines():
+        lines.append("split_at_s = 0.3" if line.startswith("split_at_s") else line)
+    toml = "\n".join(lines) + "\n"
+    sc = loads_scenario(toml, "cic-massive-short")
+    assert sc.estimation is not None and sc.herd.control == "centroid" and sc.M == 50
+    distributed = run_distributed(toml, sc.N)
+    reference = run_sim(sc).summary
+    assert distributed["runtime"]["missed_commands"] == 0
+    assert [e["event"] for e in reference["events"]] == ["split"]  # the split happened on the estimates
+    assert_same_numbers(reference, distributed)

@@ -140,5 +140,5 @@ def test_centroid_control_on_estimates_over_memory_bus_reproduces_sim() -> None:
     distributed = run_distributed(toml, sc.N)
     reference = run_sim(sc).summary
     assert distributed["runtime"]["missed_commands"] == 0
-    assert [e["event"] for e in reference["events"]] == ["split"]  # the split happened on the estimates
+    assert [e["event"] for e in reference["events"]] == ["split"]  # the split came within the run
     assert_same_numbers(reference, distributed)

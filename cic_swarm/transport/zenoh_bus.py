@@ -229,6 +229,14 @@ class BusConfig:
             "transport/link/tx/lease": round(self.lease_s * 1000.0),
             "transport/link/rx/max_message_size": self.max_message_bytes,
         }
+        if conf.get_json("connect/retry") == "null":  # a file's own retry policy stays
+            # a session the far end closed (a lease that ran out: a frozen process, a cut link) is connected
+            # again within about a second of the link's return, not Zenoh's default of up to 4 s
+            settings["connect/retry"] = {
+                "period_init_ms": 250,
+                "period_max_ms": 1000,
+                "period_increase_factor": 2,
+            }
         pairs = [(key, json.dumps(value)) for key, value in settings.items()] + list(self.settings)
         for key, text in pairs:
             try:

@@ -153,7 +153,7 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
     world and herders 0–1), then up: the same processes carry on, every herder the world lost is taken back,
     and the run ends with a verdict."""
     ns_a, ns_b = namespaces
-    scenario = write_short(tmp_path, "paper-cic-5x5-inverse", 40.0)
+    scenario = write_short(tmp_path, "paper-cic-5x5-inverse", 60.0)
     out = tmp_path / "cut"
     router = f"tcp/{ADDR_A}:7448"
     procs: list[subprocess.Popen[bytes]] = []

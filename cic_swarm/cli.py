@@ -290,6 +290,14 @@ ModeOpt = Annotated[
 ]
 
 
+def _ints(option: str, text: str) -> tuple[int, ...]:
+    """A comma-separated list of integers of a ``bench`` option (``5,10,20``), or a ConfigError naming it."""
+    try:
+        return tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"{option}: expected comma-separated integers, got {text!r}") from None
+
+
 @app.command()
 def sim(
     scenario: ScenarioArg = DEFAULT_SCENARIO,
@@ -881,13 +889,7 @@ def bench_fusion(
     from cic_swarm.bench.fusion import render_fusion_table, run_fusion_bench
 
     def go() -> int:
-        try:
-            d = tuple(int(v) for v in dims.split(","))
-            k = tuple(int(v) for v in neighbours.split(","))
-        except ValueError:
-            raise ConfigError(
-                f"--dims/--neighbours: expected comma-separated integers, got {dims!r} / {neighbours!r}"
-            ) from None
+        d, k = _ints("--dims", dims), _ints("--neighbours", neighbours)
         rows = run_fusion_bench(
             d, k, problems, seed, time_budget, memory_budget, console, objective=objective.value
         )
@@ -953,10 +955,7 @@ def bench_runtime(
     from cic_swarm.core.backend import BACKENDS
 
     def go() -> int:
-        try:
-            counts = tuple(int(v) for v in herders.split(","))
-        except ValueError:
-            raise ConfigError(f"--herders: expected comma-separated integers, got {herders!r}") from None
+        counts = _ints("--herders", herders)
         cores = tuple(c.strip() for c in core.split(","))
         bad = [c for c in cores if c not in BACKENDS]
         if bad:
@@ -1195,13 +1194,7 @@ def bench_scale(
     from cic_swarm.bench.scale import run_scale_bench
 
     def go() -> int:
-        try:
-            ns = tuple(int(v) for v in herders.split(","))
-            ms = tuple(int(v) for v in evaders.split(","))
-        except ValueError:
-            raise ConfigError(
-                f"--herders/--evaders: expected comma-separated integers, got {herders!r} / {evaders!r}"
-            ) from None
+        ns, ms = _ints("--herders", herders), _ints("--evaders", evaders)
         if min(ns) < 1 or min(ms) < 1:
             raise ConfigError("--herders/--evaders: counts must be >= 1")
         run_scale_bench(

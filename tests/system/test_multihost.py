@@ -132,15 +132,7 @@ def test_herders_split_over_two_hosts_match_single_host(
         code = world.wait(180)
         assert code in (0, 1), (logs / "world.log").read_text()  # 1: herding not done in 4 s (not an error)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        _stop(procs)
     s = load_summary(out)
     assert s["mode"] == "lockstep" and s["comm"]["rejected"] == 0
     assert_same_numbers(run_sim(load_scenario(scenario)).summary, s)
@@ -224,15 +216,7 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
         assert code in (0, 1), (logs / "world.log").read_text()
         assert all(h.poll() in (None, 0) for h in herders), [h.poll() for h in herders]  # no herder died
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        _stop(procs)
     s = load_summary(out)
     assert s["complete"] and "success" in s
     lost = [(e["herder"], e["t"]) for e in s["events"] if e["event"] == "herder_lost"]
@@ -242,6 +226,19 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
     for h, t in lost:  # every herder lost is back later, without a restart
         assert any(hb == h and tb >= t for hb, tb in back), (lost, back)
     assert all(np.isfinite(v) for v in s["final_error_m"])
+
+
+def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    """End the processes this test started (by their handles), gracefully first."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
 
 
 def _links(ns: str) -> list[str]:

@@ -135,12 +135,7 @@ class World:
         self.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
-        self.link_faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, scenario.dt_s)
-        endpoint.inject_faults(self.link_faults, WORLD, ("cmd",))  # it observes the pairs, as sent
-        self._fault_times = sorted(
-            {f.at_s for f in scenario.faults if f.kind != "partition"}
-            | {f.end_s for f in scenario.faults if f.kind == "freeze"}
-        )  # a status goes out at each (whoever does the process faults acts on it at once)
+        self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
         self.rec = Recorder(scenario)
@@ -149,11 +144,6 @@ class World:
         self.alive: set[int] = set()
         self.live: set[int] = set()  # herders taking part (started and not lost)
         self.awaited: set[int] = set()  # herders restarted or thawed by the scenario, awaited back
-        self._comebacks = sorted(
-            [(f.at_s, f.herder) for f in scenario.faults if f.kind == "restart"]
-            + [(f.end_s, f.herder) for f in scenario.faults if f.kind == "freeze"],
-            key=lambda c: c[0],
-        )
         self.last_cmd: dict[int, Array] = {}
         self.plans: dict[int, dict[int, Array | None]] = {}  # herder → step → u̇ (None: lost on the way)
         self.events: list[dict[str, Any]] = []
@@ -180,6 +170,22 @@ class World:
         # a 'done' stop it did not send, commands for steps no plan reaches (plus 1 s of its own lateness)
         reach = 2 * max(self.plant.round_every, 1) + 2 + math.ceil(1.0 / self.dt)
         endpoint.add_check(WorldGuard(self, reach))
+
+    def _init_faults(self, scenario: Scenario, endpoint: Endpoint) -> None:
+        """The scenario's fault model: the world's own fault layer (commands; it observes the pairs as sent),
+        the times it sends a status at (whoever does the process faults acts on it at once), and the
+        restarts and thaws it awaits back in lockstep."""
+        self.link_faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, scenario.dt_s)
+        endpoint.inject_faults(self.link_faults, WORLD, ("cmd",))
+        self._fault_times = sorted(
+            {f.at_s for f in scenario.faults if f.kind != "partition"}
+            | {f.end_s for f in scenario.faults if f.kind == "freeze"}
+        )
+        self._comebacks = sorted(
+            [(f.at_s, f.herder) for f in scenario.faults if f.kind == "restart"]
+            + [(f.end_s, f.herder) for f in scenario.faults if f.kind == "freeze"],
+            key=lambda c: c[0],
+        )
 
     # -- the reactor ------------------------------------------------------------------------------------
     @property

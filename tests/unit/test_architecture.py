@@ -1813,3 +1813,29 @@ def test_ruff_config_checker_reports_a_loose_config() -> None:
     assert [v.rule for v in check_ruff_config(loose)] == ["ruff-enforces-boundaries"]
     unbanned = {"tool": {"ruff": {"lint": {"select": ["TID"]}}}}
     assert len(check_ruff_config(unbanned)) == 5
+
+
+# ---------------------------------------------------------------------------------------------------------
+# rule: the reactors and the transport read in small pieces (no function over 60 lines there)
+
+SHORT_FUNCTIONS = (
+    "cic_swarm/agent",
+    "cic_swarm/world",
+    "cic_swarm/transport",
+    "cic_swarm/runtime",
+    "cic_swarm/sim.py",
+)
+MAX_FUNCTION_LINES = 60
+
+
+def test_no_long_function_in_the_runtime() -> None:
+    long = []
+    for base in SHORT_FUNCTIONS:
+        root = ROOT / base
+        for path in sorted(root.rglob("*.py")) if root.is_dir() else [root]:
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                    n = (node.end_lineno or node.lineno) - node.lineno + 1
+                    if n > MAX_FUNCTION_LINES:
+                        long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines")
+    assert not long, "functions over 60 lines (split them):\n" + "\n".join(long)

@@ -86,7 +86,12 @@ def test_ic_law_equals_the_reference(case: tuple[HerdModel, Array, Array], seed:
     fast = FAST.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xd, xdd)
     ref = REF.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xd, xdd)
     assert fast.shape == ref.shape == u.shape
-    assert close(fast, ref)
+    # round-off of the damped solve is relative to its right-hand side (F1 e + F2 ė − J_x f …, e = x − x*)
+    # over J_u's smallest singular value, not to the command it yields (which can be ~10× smaller by
+    # cancellation: hypothesis found x = (0, −1.25), (0, −3), u = (0, −2.125) at 2.5e-11 of the result)
+    rhs = (gains.F2 + gains.F1) * float(np.abs(x - x_ref).max()) + float(np.abs(J_fx @ f.ravel()).max())
+    sigma_min = float(np.linalg.svd(J_u.reshape(J_u.shape[0], -1), compute_uv=False).min(initial=np.inf))
+    assert close(fast, ref, scale=rhs / max(sigma_min, 1e-3))
 
 
 @settings(max_examples=100, deadline=None)

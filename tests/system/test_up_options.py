@@ -62,14 +62,17 @@ def _interrupt_when(args: list[str], log_line: str, tmp_path: Path) -> tuple[int
 @pytest.mark.parametrize("command", ["sim", "up"])
 def test_ctrl_c_writes_a_partial_summary_and_says_so(command: str, tmp_path: Path) -> None:
     out = tmp_path / "out"
+    # 300 s simulated: with the compiled core a 30 s sim can end (≈ 1 s) before the interrupt reaches it
     code, stderr = _interrupt_when(
-        [command, "paper-cic-5x5-inverse", "--out", str(out), "--quiet"], "starts (lockstep)", tmp_path
+        [command, "paper-cic-5x5-inverse", "--set", "duration_s=300", "--out", str(out), "--quiet"],
+        "starts (lockstep)",
+        tmp_path,
     )
     assert code == 130, stderr
     s = load_summary(out)
     assert s["complete"] is False and s["success"] is False
-    assert 0.0 <= s["sim_time_s"] < 30.0
-    assert re.search(rf"interrupted at t = {s['sim_time_s']:.2f} s of 30 s", stderr), stderr
+    assert 0.0 <= s["sim_time_s"] < 300.0
+    assert re.search(rf"interrupted at t = {s['sim_time_s']:.2f} s of 300 s", stderr), stderr
     assert f'partial {out / "summary.json"} ("complete": false)' in stderr
     ts = np.load(out / "timeseries.npz")
     assert ts["t"][-1] == pytest.approx(s["sim_time_s"])

@@ -290,6 +290,21 @@ ModeOpt = Annotated[
 ]
 
 
+def _progress(quiet: bool) -> Any:
+    """The progress bar of a run (sim, up) on stderr: description, bar, simulated time, time remaining."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.fields[t]}"),
+        TimeRemainingColumn(),
+        console=err_console,
+        disable=quiet,
+        transient=True,
+    )
+
+
 def _ints(option: str, text: str) -> tuple[int, ...]:
     """A comma-separated list of integers of a ``bench`` option (``5,10,20``), or a ConfigError naming it."""
     try:
@@ -316,7 +331,6 @@ def sim(
     record: RecordOpt = None,
 ) -> None:
     """Run a scenario in one process (the reference run): progress, a verdict table, summary.json, timeseries.npz."""
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     from cic_swarm.report import exit_code, print_verdict
     from cic_swarm.sim import RunInterrupted, run_sim
@@ -329,15 +343,7 @@ def sim(
         out_dir = _writable_dir(out or Path("runs") / f"{sc.name}-sim")
         rec = None if record is None else SimRecord(_record_file(record), scenario_text(scenario, sets or ()))
         try:
-            with Progress(
-                TextColumn("[bold]{task.description}"),
-                BarColumn(),
-                TextColumn("{task.fields[t]}"),
-                TimeRemainingColumn(),
-                console=err_console,
-                disable=quiet,
-                transient=True,
-            ) as prog:
+            with _progress(quiet) as prog:
                 task = prog.add_task(f"sim {sc.name}", total=sc.steps, t="")
                 result = run_sim(
                     sc,
@@ -576,8 +582,6 @@ def up(
     timeseries.npz, stops every child. Exit codes as `cic-swarm --help` lists them; Ctrl-C stops everything
     and leaves the partial summary.json ("complete": false) of the time reached.
     """
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
     from cic_swarm.report import exit_code, print_verdict
     from cic_swarm.supervisor import UpConfig, run_up
     from cic_swarm.transport.keys import validate_run
@@ -630,15 +634,7 @@ def up(
         )
         # one line, never wrapped, for scripts and for the monitoring commands (list/echo/hz --connect)
         err_console.print(f"run {cfg.run} router {router}", soft_wrap=True, highlight=False, markup=False)
-        with Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            TextColumn("{task.fields[t]}"),
-            TimeRemainingColumn(),
-            console=err_console,
-            disable=quiet,
-            transient=True,
-        ) as prog:
+        with _progress(quiet) as prog:
             task = prog.add_task(f"up {sc.name}", total=sc.duration_s, t="starting")
             try:
                 summary = run_up(

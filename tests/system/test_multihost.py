@@ -21,7 +21,7 @@ import pytest
 from cic_swarm.scenario import load_scenario
 from cic_swarm.sim import run_sim
 from tests.component.test_lockstep_memory import assert_same_numbers
-from tests.system.conftest import CLI, load_summary, write_short
+from tests.system.conftest import CLI, load_summary, wait_for, write_short
 
 pytestmark = pytest.mark.system
 
@@ -81,11 +81,7 @@ def test_herders_split_over_two_hosts_match_single_host(
     logs.mkdir()
 
     def start(ns: str, name: str, args: list[str]) -> subprocess.Popen[bytes]:
-        fh = open(logs / f"{name}.log", "wb")
-        p = subprocess.Popen(["ip", "netns", "exec", ns, *CLI, *args], stdout=fh, stderr=subprocess.STDOUT)
-        fh.close()
-        procs.append(p)
-        return p
+        return _start(logs, procs, ns, name, args)
 
     try:
         start(ns_a, "router", ["router", "--listen", router, *secure])
@@ -154,11 +150,7 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
     dev_a = next(d for d in _links(ns_a) if d.startswith("cva"))
 
     def start(ns: str, name: str, args: list[str]) -> subprocess.Popen[bytes]:
-        fh = open(logs / f"{name}.log", "wb")
-        p = subprocess.Popen(["ip", "netns", "exec", ns, *CLI, *args], stdout=fh, stderr=subprocess.STDOUT)
-        fh.close()
-        procs.append(p)
-        return p
+        return _start(logs, procs, ns, name, args)
 
     try:
         start(ns_a, "router", ["router", "--listen", router])
@@ -204,10 +196,12 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
                     ],
                 )
             )
-        deadline = time.monotonic() + 90
-        while "starts" not in (logs / "world.log").read_text(errors="replace"):
-            assert time.monotonic() < deadline and world.poll() is None, (logs / "world.log").read_text()
-            time.sleep(0.1)
+        wait_for(
+            lambda: world.poll() is None and "starts" in (logs / "world.log").read_text(errors="replace"),
+            90.0,
+            "the world's start",
+        )
+        # The fault's own timing, not waits for a condition: the cut comes 1.5 s into the run and lasts 3 s.
         time.sleep(1.5)
         _ip("-n", ns_a, "link", "set", dev_a, "down")
         time.sleep(3.0)
@@ -226,6 +220,17 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
     for h, t in lost:  # every herder lost is back later, without a restart
         assert any(hb == h and tb >= t for hb, tb in back), (lost, back)
     assert all(np.isfinite(v) for v in s["final_error_m"])
+
+
+def _start(
+    logs: Path, procs: list[subprocess.Popen[bytes]], ns: str, name: str, args: list[str]
+) -> subprocess.Popen[bytes]:
+    """``cic-swarm ARGS`` in namespace ``ns``, its output in LOGS/NAME.log; remembered in ``procs``."""
+    fh = open(logs / f"{name}.log", "wb")
+    p = subprocess.Popen(["ip", "netns", "exec", ns, *CLI, *args], stdout=fh, stderr=subprocess.STDOUT)
+    fh.close()
+    procs.append(p)
+    return p
 
 
 def _stop(procs: list[subprocess.Popen[bytes]]) -> None:

@@ -65,7 +65,7 @@ class AgentConfig:
     run: str
     herder: int
     join_timeout_s: float = 60.0  # scenario fetch, start and roster
-    tick_timeout_s: float = 10.0  # no tick for this long after the start → the world is gone
+    tick_timeout_s: float = 10.0  # no tick (nor news of the world's token) this long → the world is gone
     linger_s: float = 5.0  # after the last tick, wait this long for the world's stop
     timing: Timing = field(default_factory=Timing)
     seed: int | None = None
@@ -219,6 +219,11 @@ class Agent:
         j = self.keys.parse_alive_key(ev.key)
         if j is None:
             self.world_alive = ev.alive
+            if self.state == "running":
+                # news of the link: the tick timeout counts from here, so a thawed herder whose session the
+                # router closed (its lease ran out) has a whole timeout to connect again
+                self._last_tick = self.clock.now()
+                log.warning("herder %d: the world's token %s", self.i, "is back" if ev.alive else "is gone")
         elif ev.alive:
             self.alive.add(j)
         else:

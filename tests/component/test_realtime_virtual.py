@@ -13,8 +13,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cic_swarm.runtime.modes import get_mode
 from cic_swarm.scenario import Scenario, loads_scenario
 from cic_swarm.sim import VirtualSwarm, build_swarm
+from cic_swarm.transport.bus import LivelinessEvent
 from cic_swarm.transport.messages import Command, Info
 from tests.component.test_lockstep_memory import short
 
@@ -152,3 +154,37 @@ def test_the_world_publishes_the_truth_at_10_hz_for_monitors() -> None:
     for m in got:
         np.testing.assert_array_equal(m.x, rec.x[m.k])
         np.testing.assert_array_equal(m.u, rec.u[m.k])
+
+
+def test_a_thawed_herder_whose_link_comes_back_late_keeps_waiting_for_it_and_rejoins() -> None:
+    """SIGSTOP in ``up``: the router's lease on the frozen herder runs out, so the world drops it, and at the
+    thaw the herder's own session finds itself closed (the world's token is gone to it) and needs a while to
+    connect again. Here, on virtual time: frozen 2 → 10 s, cut off from everything 2 → 15 s (longer after the
+    last tick than the herder's 10 s tick timeout). The world's token going is news of the link: the herder
+    waits a whole timeout from there, gets the ticks again and is taken back."""
+    sc = loads_scenario(short("paper-cic-5x5-inverse", 20.0), "paper-cic-5x5-inverse")
+    cut = (2.0, 15.0)
+
+    def delay(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
+        return None if "herder-1" in (sender, receiver) and cut[0] <= now < cut[1] else LATENCY_S
+
+    swarm = build_swarm(sc, mode="realtime", delay=delay)
+    world, herder = swarm.world, swarm.agents[1]
+    world_token, own_token = world.keys.alive_world, herder.keys.alive_herder(1)
+    swarm.runner.run(until_s=cut[0])
+    swarm.runner.freeze(herder)
+    swarm.runner.run(until_s=4.5)
+    world.handle(LivelinessEvent(own_token, alive=False))  # the router's lease on it ran out
+    swarm.runner.run(until_s=10.0)
+    swarm.runner.thaw(herder)
+    herder.handle(LivelinessEvent(world_token, alive=False))  # its own session: closed
+    swarm.runner.run(until_s=cut[1])
+    herder.handle(LivelinessEvent(world_token, alive=True))  # connected again
+    world.handle(LivelinessEvent(own_token, alive=True))
+    summary = swarm.run()
+    events = [(e["event"], e.get("herder")) for e in summary["events"] if e["event"] != "checkpoint"]
+    assert events == [("herder_lost", 1), ("herder_rejoined", 1)], summary["events"]
+    back = next(e["t"] for e in summary["events"] if e["event"] == "herder_rejoined")
+    lead = get_mode("realtime").start_lead_s  # the run's t = 0 is this long after the virtual clock's 0
+    assert cut[1] - lead <= back < cut[1] - lead + 0.5  # at its first command after the link's return
+    assert herder.done

@@ -74,7 +74,8 @@ def test_a_frozen_herder_is_taken_back_in_lockstep_and_the_run_keeps_its_pace(tm
 
 def test_a_frozen_herder_is_taken_back_in_realtime(tmp_path: Path) -> None:
     s, _ = _run(tmp_path, "freeze-rt", scenario_text("paper-cic-5x5-inverse") + FREEZE, "--mode", "realtime")
-    assert ("herder_rejoined", 1) in events(s), s["events"]
+    log = (tmp_path / "freeze-rt" / "logs" / "herder-1.log").read_text(encoding="utf-8")
+    assert ("herder_rejoined", 1) in events(s), (s["events"], log[-3000:])
     assert s["final_error_max_m"] <= 0.3  # the loaded-machine bar of the realtime default (issue 9)
 
 

@@ -67,11 +67,14 @@ def to_ns(seconds: float) -> int:
 
 def sim_time_s(msg: WireMessage, dt: float | None) -> float | None:
     """A message's own simulated time: ``t`` if it has one, else ``k·dt`` (None without either)."""
-    t = getattr(msg, "t", None)
-    if isinstance(t, float) and getattr(msg, "TYPE", "") != "start":
+    return message_time(getattr(msg, "TYPE", ""), getattr(msg, "t", None), getattr(msg, "k", None), dt)
+
+
+def message_time(type_name: str, t: object, k: object, dt: float | None) -> float | None:
+    """:func:`sim_time_s` of a message's type and its ``t`` and ``k`` fields (a start's ``t0`` is wall time)."""
+    if isinstance(t, float) and type_name != "start":
         return t
-    k = getattr(msg, "k", None)
-    if isinstance(k, int) and dt is not None:
+    if isinstance(k, int) and not isinstance(k, bool) and dt is not None:
         return k * dt
     return None
 

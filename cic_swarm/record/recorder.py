@@ -4,6 +4,14 @@ monitor) and the in-process tap of ``cic-swarm sim --record``.
 Both hand every sample to one :class:`Tap`, which writes it on the wire channel of its key as it was sent
 (in ``sim``, where messages travel as objects, it encodes them: the same bytes a Zenoh run sends) and feeds
 the decoded message to the :class:`~cic_swarm.record.derive.Deriver` for the derived channels.
+
+``cic-swarm record`` beside a live run does as little as it can while the run goes on — its CPU is the
+run's on a machine the run keeps busy: it writes each sample as sent at once (its type from its key, its
+simulated time read without checking the message: :func:`~cic_swarm.transport.messages.peek`), and decodes
+the samples and derives the channels from them after the run's stop (or once :data:`DEFER_BYTES` have
+piled up, so a long recording holds a bounded amount in memory). The derived messages keep their receive
+times as log times; they come later in the file than the wire messages of the same time (MCAP readers
+order by log time through the index).
 """
 
 from __future__ import annotations
@@ -16,15 +24,18 @@ from typing import Any, cast
 
 from cic_swarm.errors import ConfigError, DecodeError
 from cic_swarm.record.derive import Deriver
-from cic_swarm.record.mcapio import NS, RecordingWriter, sim_time_s, to_ns
+from cic_swarm.record.mcapio import NS, RecordingWriter, message_time, sim_time_s, to_ns
+from cic_swarm.runtime.authority import FAMILY_TYPES
 from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.scenario import Scenario, loads_scenario
 from cic_swarm.transport.bus import Bus, InMemoryNetwork, Subscription
 from cic_swarm.transport.keys import Keys
-from cic_swarm.transport.messages import Message, ScenarioDoc, Start, Stop, WorldStatus, decode
+from cic_swarm.transport.messages import Message, ScenarioDoc, Stop, decode, peek
 
 log = logging.getLogger(__name__)
 
+DEFER_BYTES = 64 * 1024 * 1024
+"""The samples ``cic-swarm record`` holds undecoded (their bytes) before it decodes and derives from them."""
 RECORDER_TOKEN = "record"
 """The monitor name of a recorder (its liveliness token ``cic/@v1/RUN/monitor/record``)."""
 
@@ -43,6 +54,8 @@ class Tap:
         self.undecodable = 0
         self.run_ns = 0
         """The latest simulated time of any message so far (the log time of an in-process run)."""
+        self._later: list[tuple[bytes, int]] = []  # written, not yet decoded: (payload, log_ns)
+        self._later_bytes = 0
 
     def set_scenario(self, toml: str, source: str = "<recorded scenario>") -> None:
         """The run's scenario (from its ScenarioDoc): the simulated times and the derived channels need it."""
@@ -86,7 +99,44 @@ class Tap:
                 self.w.write_derived(topic, schema, blob, log_ns)
         return msg
 
+    def sample_later(self, key: str, payload: bytes | bytearray | memoryview, log_ns: int) -> str:
+        """Write one received sample as sent, now; decode it and derive from it in :meth:`catch_up`. Its
+        wire channel's type is its key's (the one type the key family carries); its publish time is its own
+        simulated time as it claims it. Returns the type the sample claims ("" if it is not a msgpack map)."""
+        data = bytes(payload)
+        head = peek(data)
+        name, t, k = head if head is not None else ("", None, None)
+        if name == "scenario":
+            self.sample(key, data, log_ns)  # the scenario it needs at once (a reply, seldom a sample)
+            return name
+        type_name = self.types.get(key)
+        if type_name is None:
+            family = self.keys.family(key)
+            type_name = self.types[key] = FAMILY_TYPES[family[0]].TYPE if family is not None else "invalid"
+        sim_t = message_time(name, t, k, self.scenario.dt_s if self.scenario else None)
+        self.w.write_wire(key, data, type_name, log_ns, log_ns if sim_t is None else to_ns(sim_t))
+        self._later.append((data, log_ns))
+        self._later_bytes += len(data)
+        if self._later_bytes > DEFER_BYTES:
+            self.catch_up()
+        return name
+
+    def catch_up(self) -> None:
+        """Decode what :meth:`sample_later` wrote (counting what does not decode) and write the derived
+        messages it gives rise to, at the samples' receive times."""
+        later, self._later, self._later_bytes = self._later, [], 0
+        for data, log_ns in later:
+            try:
+                msg = decode(data, run=self.run)
+            except DecodeError:
+                self.undecodable += 1
+                continue
+            if self.deriver is not None:
+                for topic, schema, blob in self.deriver.feed(msg):
+                    self.w.write_derived(topic, schema, blob, log_ns)
+
     def finish(self, log_ns: int | None = None) -> None:
+        self.catch_up()
         log_ns = self.run_ns if log_ns is None else log_ns
         if self.deriver is not None:
             for topic, schema, blob in self.deriver.finish():
@@ -201,7 +251,7 @@ def record_run(bus: Bus, cfg: RecordConfig, clock: Clock | None = None) -> Recor
                 _record_loop(bus, sub, tap, cfg, clock)
         finally:
             for key, payload in sub.drain():  # what came in before the end
-                tap.sample(key, payload, to_ns(clock.wall()))
+                tap.sample_later(key, payload, to_ns(clock.wall()))
             tap.finish(to_ns(clock.wall()))
         return RecordStats(writer.messages, sub.dropped, tap.undecodable)
 
@@ -213,9 +263,18 @@ def _record_loop(bus: Bus, sub: Subscription[Any], tap: Tap, cfg: RecordConfig, 
         got = sub.recv(min(0.2, end - now))
         if got is None:
             continue
-        msg = tap.sample(got[0], got[1], to_ns(clock.wall()))
-        if tap.scenario is None and isinstance(msg, WorldStatus | Start) and clock.now() >= next_fetch:
+        claims = tap.sample_later(got[0], got[1], to_ns(clock.wall()))
+        if tap.scenario is None and claims in ("world_status", "start") and clock.now() >= next_fetch:
             _fetch_scenario(bus, tap, clock, 1.0)  # the world is up: ask it (samples queue meanwhile)
             next_fetch = clock.now() + 1.0
-        if isinstance(msg, Stop):
+        if claims == "stop" and _is_stop(got[1], tap.run):
             end = min(end, clock.now() + cfg.linger_s)
+
+
+def _is_stop(payload: bytes, run: str) -> bool:
+    """Whether a sample that claims to be a stop is a valid stop of the run."""
+    try:
+        decode(payload, run=run, expect=Stop)
+    except DecodeError:
+        return False
+    return True

@@ -56,6 +56,7 @@ __all__ = [
     "Tick",
     "WorldStatus",
     "decode",
+    "peek",
     "schema_markdown",
     "to_jsonable",
     "write_schema",
@@ -929,6 +930,22 @@ def _envelope(wire: dict[str, Any], run: str, expect: type[_Message] | None) -> 
         got = f"{wire.get('run')!r:.80}"
         raise DecodeError(f"{type_name}: run id mismatch: message is for run {got}, this is {run!r}", "run")
     return cls
+
+
+def peek(payload: Payload) -> tuple[str, float | None, int | None] | None:
+    """What a sample says it is, unchecked: its ``type``, ``t`` and ``k`` (each None where absent or not of
+    its kind), or None if it is not a msgpack map within :data:`MAX_PAYLOAD_BYTES` — for a recorder, which
+    writes every sample as sent and decodes later (:func:`decode` is the check)."""
+    try:
+        obj = _unpack(payload)
+    except DecodeError:
+        return None
+    name, t, k = obj.get("type"), obj.get("t"), obj.get("k")
+    return (
+        name if isinstance(name, str) else "",
+        t if isinstance(t, float) else None,
+        k if isinstance(k, int) and not isinstance(k, bool) else None,
+    )
 
 
 @overload

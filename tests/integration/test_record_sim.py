@@ -125,3 +125,45 @@ def test_report_refuses_what_it_cannot_reproduce(tmp_path: Path) -> None:
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     r = runner.invoke(app, ["report", str(cut), "--out", str(tmp_path / "rep")])
     assert r.exit_code == 2 and "ends before the run does" in r.output.replace("\n", " ")
+
+
+def test_the_live_recorder_writes_at_once_and_derives_after_the_run_the_same_file(tmp_path: Path) -> None:
+    """``cic-swarm record`` beside a live run writes each sample as sent and decodes and derives only at the
+    end: the same wire and derived messages as decoding each sample as it comes, and what does not decode
+    is still recorded (on its key's channel) and counted."""
+    import time
+
+    from cic_swarm.record.mcapio import RecordingWriter
+    from cic_swarm.record.recorder import Tap
+
+    rec = read_recording(sim_record(tmp_path, "paper-cic-5x5-inverse", 3.0), derived=True)
+    forged = rec.wire[40]
+    files = []
+    for how in ("at once", "later"):
+        path = tmp_path / f"{how}.mcap"
+        writer = RecordingWriter(path, time.monotonic, {"run": rec.run})
+        tap = Tap(writer, rec.run)
+        for i, w in enumerate(rec.wire):
+            if how == "at once":
+                tap.sample(w.key, w.payload, w.log_ns)
+            else:
+                tap.sample_later(w.key, w.payload, w.log_ns)
+                if w.type == "scenario":
+                    assert tap.scenario is not None  # known at once: the publish times need its dt
+                elif i < 100:  # written at once, not decoded yet
+                    assert tap.undecodable == 0 and writer.messages == i + 1 + (i > 40)
+            if i == 40:  # a v2 map on a v1 key
+                (tap.sample if how == "at once" else tap.sample_later)(forged.key, b"\x81\xa1v\x02", w.log_ns)
+        tap.finish()
+        writer.close()
+        files.append(read_recording(path, derived=True))
+        assert tap.undecodable == 1
+    now, later = files
+    assert [(w.key, w.payload, w.publish_ns) for w in later.wire] == [
+        (w.key, w.payload, w.publish_ns) for w in now.wire
+    ]
+    assert [w.type for w in later.wire if w.payload == b"\x81\xa1v\x02"] == [forged.type]  # its key's
+    assert len(now.derived) > 100
+    assert [(d.topic, d.data, d.log_ns) for d in later.derived] == [
+        (d.topic, d.data, d.log_ns) for d in now.derived
+    ]

@@ -962,6 +962,23 @@ def bench_runtime(
     _guard(go)
 
 
+@bench_app.command("record")
+def bench_record(
+    scenario: ScenarioArg = DEFAULT_SCENARIO,
+    pairs: Annotated[
+        int, typer.Option(min=1, help="Alternated pairs of runs, without and with --record.")
+    ] = 3,
+) -> None:
+    """What `up --record` costs a lockstep run: up without and with a recorder, alternated (same load)."""
+    from cic_swarm.bench.record import run_record_bench
+
+    def go() -> int:
+        run_record_bench(scenario, pairs, console)
+        return 0
+
+    _guard(go)
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Recordings (MCAP), replay, the live Foxglove view, sweeps
 # ---------------------------------------------------------------------------------------------------------
@@ -1000,7 +1017,11 @@ def record(
                 return 130
         console.print(
             f"recorded {stats.messages} messages to {output}"
-            + (f" ({stats.dropped} dropped: the recorder fell behind)" if stats.dropped else "")
+            + (
+                f" (it fell behind {stats.overflows} time(s): older messages may be lost)"
+                if stats.overflows
+                else ""
+            )
         )
         return 0
 

@@ -184,7 +184,14 @@ def _cell(
 
 
 def _up(
-    path: Path, sc: Scenario, out: Path, mode: str, *, count_traffic: bool, tls_dir: Path | None = None
+    path: Path,
+    sc: Scenario,
+    out: Path,
+    mode: str,
+    *,
+    count_traffic: bool,
+    tls_dir: Path | None = None,
+    record: Path | None = None,
 ) -> dict[str, Any]:
     from cic_swarm.supervisor import UpConfig, run_up
     from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
@@ -196,6 +203,7 @@ def _up(
         mode=mode,
         count_traffic=count_traffic,
         tls_dir=tls_dir,
+        record=record,
     )
     router = loopback_endpoint()
     settings: tuple[tuple[str, str], ...] = ()

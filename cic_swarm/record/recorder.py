@@ -28,7 +28,7 @@ from cic_swarm.record.mcapio import NS, RecordingWriter, message_time, sim_time_
 from cic_swarm.runtime.authority import FAMILY_TYPES
 from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.scenario import Scenario, loads_scenario
-from cic_swarm.transport.bus import Bus, InMemoryNetwork, Subscription
+from cic_swarm.transport.bus import Batches, Bus, InMemoryNetwork, Subscription
 from cic_swarm.transport.keys import Keys
 from cic_swarm.transport.messages import Message, ScenarioDoc, Stop, decode, peek
 
@@ -36,6 +36,9 @@ log = logging.getLogger(__name__)
 
 DEFER_BYTES = 64 * 1024 * 1024
 """The samples ``cic-swarm record`` holds undecoded (their bytes) before it decodes and derives from them."""
+POLL_S = 0.05
+"""How often ``cic-swarm record`` takes the samples queued since (a sample's log time is its router's stamp,
+so the batching does not delay it)."""
 RECORDER_TOKEN = "record"
 """The monitor name of a recorder (its liveliness token ``cic/@v1/RUN/monitor/record``)."""
 
@@ -218,7 +221,8 @@ class RecordConfig:
 @dataclass
 class RecordStats:
     messages: int
-    dropped: int
+    overflows: int
+    """Times the recorder found its queue full (it fell behind: older samples may be lost)."""
     undecodable: int
     truncated_by_signal: bool = False
 
@@ -244,31 +248,54 @@ def record_run(bus: Bus, cfg: RecordConfig, clock: Clock | None = None) -> Recor
         cfg.path, clock.now, {"run": cfg.run, "source": "record", "host": os.uname().nodename}
     )
     tap = Tap(writer, cfg.run, derived=cfg.derived)
-    with writer, bus.subscribe(keys.all, capacity=cfg.capacity) as sub:
+    with writer, bus.subscribe_batches(keys.all, capacity=cfg.capacity) as sub:
+        loop = _RecordLoop(bus, sub, tap, cfg, clock)
         try:
             with bus.declare_token(keys.monitor_token(RECORDER_TOKEN)):
                 _fetch_scenario(bus, tap, clock, 0.5)
-                _record_loop(bus, sub, tap, cfg, clock)
+                loop.run()
         finally:
-            for key, payload in sub.drain():  # what came in before the end
-                tap.sample_later(key, payload, to_ns(clock.wall()))
+            loop.take()  # what came in before the end
             tap.finish(to_ns(clock.wall()))
-        return RecordStats(writer.messages, sub.dropped, tap.undecodable)
+        return RecordStats(writer.messages, loop.overflows, tap.undecodable)
 
 
-def _record_loop(bus: Bus, sub: Subscription[Any], tap: Tap, cfg: RecordConfig, clock: Clock) -> None:
-    end = clock.now() + cfg.duration_s if cfg.duration_s > 0 else float("inf")
-    next_fetch = clock.now()
-    while (now := clock.now()) < end:
-        got = sub.recv(min(0.2, end - now))
-        if got is None:
-            continue
-        claims = tap.sample_later(got[0], got[1], to_ns(clock.wall()))
-        if tap.scenario is None and claims in ("world_status", "start") and clock.now() >= next_fetch:
-            _fetch_scenario(bus, tap, clock, 1.0)  # the world is up: ask it (samples queue meanwhile)
-            next_fetch = clock.now() + 1.0
-        if claims == "stop" and _is_stop(got[1], tap.run):
-            end = min(end, clock.now() + cfg.linger_s)
+class _RecordLoop:
+    """Every :data:`POLL_S`, the batch of samples queued since: written at once (:meth:`Tap.sample_later`),
+    logged at the time the router stamped on each (the recorder's own clock for a sample without one)."""
+
+    def __init__(self, bus: Bus, sub: Batches, tap: Tap, cfg: RecordConfig, clock: Clock) -> None:
+        self.bus, self.sub, self.tap, self.cfg, self.clock = bus, sub, tap, cfg, clock
+        self.end = clock.now() + cfg.duration_s if cfg.duration_s > 0 else float("inf")
+        self.next_fetch = clock.now()
+        self.overflows = 0
+        """Batches that came full (the transport's queue may have dropped older samples meanwhile)."""
+
+    def run(self) -> None:
+        while self.clock.now() < self.end:
+            if not self.take():
+                self.clock.sleep_until(min(self.clock.now() + POLL_S, self.end))
+
+    def take(self) -> int:
+        batch = self.sub.take(self.cfg.capacity)
+        if len(batch) >= self.cfg.capacity:
+            self.overflows += 1
+            log.warning("the recorder fell %d samples behind: older ones may be lost", len(batch))
+        tap, clock = self.tap, self.clock
+        for key, payload, stamp in batch:
+            claims = tap.sample_later(key, payload, stamp if stamp is not None else to_ns(clock.wall()))
+            if (
+                tap.scenario is None
+                and claims in ("world_status", "start")
+                and clock.now() >= self.next_fetch
+            ):
+                _fetch_scenario(
+                    self.bus, tap, clock, 1.0
+                )  # the world is up: ask it (samples queue meanwhile)
+                self.next_fetch = clock.now() + 1.0
+            if claims == "stop" and _is_stop(payload, tap.run):
+                self.end = min(self.end, clock.now() + self.cfg.linger_s)
+        return len(batch)
 
 
 def _is_stop(payload: bytes, run: str) -> bool:

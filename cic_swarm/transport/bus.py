@@ -42,6 +42,7 @@ from cic_swarm.runtime.clock import Clock, WallClock
 
 __all__ = [
     "DEFAULT_CAPACITY",
+    "Batches",
     "Bus",
     "BusClosedError",
     "Channel",
@@ -54,6 +55,7 @@ __all__ = [
     "Queryable",
     "Received",
     "Sink",
+    "Stamped",
     "Subscription",
     "Token",
     "TransportError",
@@ -69,6 +71,9 @@ DEFAULT_CAPACITY: Final = 4096
 
 Received: TypeAlias = tuple[str, bytes]
 """One sample: the concrete key it was published on, and its payload."""
+Stamped: TypeAlias = tuple[str, bytes, int | None]
+"""One sample of :meth:`Bus.subscribe_batches`: key, payload, and the time the network stamped on it (ns since
+the UNIX epoch: a Zenoh router's timestamp of when it received it), or None where it has none."""
 
 Deliver: TypeAlias = "Callable[[Sink[Any], Any, str, str], None]"
 """A simulated network's delivery: ``deliver(sink, item, sender, receiver)`` (see InMemoryNetwork.deliver)."""
@@ -453,6 +458,21 @@ class Subscription(_Handle, Generic[T]):
         self._inbox.close()
 
 
+class Batches(_Handle):
+    """A subscription read in batches, for a consumer that must cost the network's other processes as little
+    as it can (a recorder): samples queue inside the transport with nothing of this process run per sample,
+    and :meth:`take` hands over everything queued, oldest first. A full queue drops its oldest samples
+    (``capacity``: a consumer that falls that far behind loses history, the run never waits for it)."""
+
+    def __init__(self, key: str, take: Callable[[int], list[Stamped]], on_close: Callable[[], None]) -> None:
+        super().__init__(key, on_close)
+        self._take = take
+
+    def take(self, max_items: int = 1 << 16) -> list[Stamped]:
+        """Every sample queued now (at most ``max_items``), oldest first; an empty list at once if none."""
+        return [] if self.closed else self._take(max_items)
+
+
 class Token(_Handle):
     """A liveliness token: its key is in every roster until it is closed (or its bus closes or dies)."""
 
@@ -475,6 +495,10 @@ class Bus(Protocol):
         self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None
     ) -> Subscription[Received]:
         """A pull subscription on ``key_expr`` (wildcards allowed); into ``sink`` if given."""
+        ...
+
+    def subscribe_batches(self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY) -> Batches:
+        """A batch subscription on ``key_expr`` (:class:`Batches`): no callback per sample."""
         ...
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Queryable:
@@ -780,6 +804,16 @@ class InMemoryBus:
         sub = Subscription(key_expr, inbox, self._network._subscribe(key_expr, inbox, self))
         self._track(sub)
         return sub
+
+    def subscribe_batches(self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY) -> Batches:
+        sub = self.subscribe(key_expr, capacity=capacity)  # (in memory: no network time stamps)
+
+        def take(max_items: int) -> list[Stamped]:
+            return [(key, payload, None) for key, payload in sub.drain(max_items)]
+
+        batches = Batches(key_expr, take, sub.close)
+        self._track(batches)
+        return batches
 
     def declare_queryable(self, key: str, handler: QueryHandler) -> Queryable:
         self._check_open()

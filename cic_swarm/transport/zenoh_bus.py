@@ -43,6 +43,7 @@ from cic_swarm.errors import ConfigError
 from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
+    Batches,
     BusClosedError,
     Channel,
     Inbox,
@@ -50,6 +51,7 @@ from cic_swarm.transport.bus import (
     Queryable,
     QueryHandler,
     Received,
+    Stamped,
     Subscription,
     Token,
     TransportError,
@@ -307,7 +309,7 @@ class ZenohBus:
         self._lock = threading.RLock()
         self._closed = False
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}
-        self._handles: list[Subscription[Any] | Token | Queryable] = []
+        self._handles: list[Subscription[Any] | Batches | Token | Queryable] = []
         self.callback_errors = 0
         """Exceptions caught inside Zenoh callbacks (should stay 0)."""
         try:
@@ -367,7 +369,7 @@ class ZenohBus:
         if self._closed:
             raise BusClosedError(f"{self!r} is closed")
 
-    def _track(self, handle: Subscription[Any] | Token | Queryable) -> None:
+    def _track(self, handle: Subscription[Any] | Batches | Token | Queryable) -> None:
         with self._lock:
             self._handles = [h for h in self._handles if not h.closed]
             self._handles.append(handle)
@@ -427,6 +429,28 @@ class ZenohBus:
         except zenoh.ZError as exc:
             raise TransportError(f"cannot subscribe to {key_expr!r}: {_zerror(exc)}") from None
         handle: Subscription[Received] = Subscription(key_expr, inbox, self._undeclarer(sub))
+        self._track(handle)
+        return handle
+
+    def subscribe_batches(self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY) -> Batches:
+        """Samples queue in Zenoh's own ring channel (no Python runs per sample, no wake-up per sample); each
+        carries the router's timestamp when it passed through one (``timestamping`` is on for routers)."""
+        self._check_open()
+        validate_key_expr(key_expr)
+        try:
+            sub = self._session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(capacity))
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot subscribe to {key_expr!r}: {_zerror(exc)}") from None
+
+        def take(max_items: int) -> list[Stamped]:
+            out: list[Stamped] = []
+            while len(out) < max_items and (sample := sub.try_recv()) is not None:
+                stamp = sample.timestamp
+                ns = stamp.get_time_as_ntp64().as_nanos() if stamp is not None else None
+                out.append((str(sample.key_expr), sample.payload.to_bytes(), ns))
+            return out
+
+        handle = Batches(key_expr, take, self._undeclarer(sub))
         self._track(handle)
         return handle
 

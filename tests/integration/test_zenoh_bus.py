@@ -164,6 +164,49 @@ def test_contract_full_subscription_drops_oldest(pair: tuple[Bus, Bus]) -> None:
     assert [p for _, p in sub.drain()] == [bytes([i]) for i in range(15, 20)]
 
 
+def test_contract_batch_subscription_takes_everything_queued_and_drops_the_oldest(
+    pair: tuple[Bus, Bus],
+) -> None:
+    a, b = pair
+    batches = b.subscribe_batches(K.herders("info"), capacity=8)
+    witness = b.subscribe(K.herders("info"))  # the same samples, on the same session
+    assert a.wait_matching(K.herder_info(1), DEADLINE_S)
+    a.publish(K.herder_info(1), b"first")
+    got: list[Any] = []
+    assert wait_for(lambda: bool(got.extend(batches.take()) or got))
+    assert [(k, p) for k, p, _ in got] == [(K.herder_info(1), b"first")]
+    for i in range(20):
+        a.publish(K.herder_info(1), bytes([i]))
+    a.publish(K.herder_cmd(1), b"not an info")
+    assert len(recv_n(witness, 21)) == 21  # "first" and the 20: all delivered to this session by now
+    later: list[Any] = []
+    assert wait_for(lambda: bool(later.extend(batches.take()) or (later and later[-1][1] == bytes([19]))))
+    values = [p[0] for _, p, _ in later]
+    assert values == sorted(values) and values[0] >= 11 and len(values) <= 9  # the newest 8 (and a straggler)
+    assert batches.take() == []
+    batches.close()
+    assert batches.take() == []
+
+
+def test_batches_carry_the_router_s_time_stamp() -> None:
+    port = free_port()
+    with (
+        ZenohBus(BusConfig(mode="router", listen=[loopback_endpoint(port)], lease_s=LEASE_S)),
+        ZenohBus(joiner_config(port)) as world,
+        ZenohBus(BusConfig(mode="client", connect=[loopback_endpoint(port)])) as recorder,
+    ):
+        batches = recorder.subscribe_batches(K.all)
+        assert world.wait_matching(K.world_status, DEADLINE_S)
+        before = time.time_ns()
+        world.publish(K.world_status, b"s")
+        got: list[Any] = []
+        assert wait_for(lambda: bool(got.extend(batches.take()) or got))
+        after = time.time_ns()
+        ((key, payload, stamp),) = got
+        assert (key, payload) == (K.world_status, b"s")
+        assert stamp is not None and before - 5_000_000 <= stamp <= after + 5_000_000  # ns since the epoch
+
+
 def test_contract_queryable_get(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     start = time.monotonic()

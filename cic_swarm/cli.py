@@ -677,6 +677,14 @@ def world(
     start_timeout: Annotated[
         float, typer.Option(min=0.0, help="How long to wait for the start [s].")
     ] = 300.0,
+    record_to: Annotated[
+        Path | None,
+        typer.Option(
+            "--record",
+            metavar="<path>",
+            help="Record the world's traffic (all of the run's messages) to this MCAP file.",
+        ),
+    ] = None,
 ) -> None:
     """The world process: truth, sensors, the scenario queryable and the verdict (for several machines)."""
     from cic_swarm.report import exit_code, passed
@@ -697,8 +705,18 @@ def world(
             mode=mode.value,
             start_timeout_s=start_timeout,
         )
-        with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast, tls, "world")) as bus:
-            summary = run_world(cfg, bus)
+        recorder = None
+        if record_to is not None:
+            from cic_swarm.record.recorder import ProcessRecorder
+            from cic_swarm.runtime.clock import WallClock
+
+            recorder = ProcessRecorder(_record_file(record_to), run, cfg.scenario_toml, WallClock())
+        try:
+            with ZenohBus(_bus_config("peer", listen, connect, zenoh_config, multicast, tls, "world")) as bus:
+                summary = run_world(cfg, bus, tap=recorder)
+        finally:
+            if recorder is not None:
+                recorder.close()
         console.print(
             f"world {run}: {'SUCCESS' if passed(summary) else 'FAILED'}, max error "
             f"{summary['final_error_max_m']:.3f} m; wrote {cfg.out_dir}/summary.json"

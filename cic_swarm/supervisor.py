@@ -38,6 +38,8 @@ _log = logging.getLogger("cic_swarm.supervisor")
 
 _EXIT_POLL_S = 0.02
 """How often a wait for a child's exit polls it (``Popen.wait`` itself polls at up to 50 ms)."""
+RECORDING_WAIT_S = 30.0
+"""After the run, how long the world may take to finish its recording (plus the run's simulated duration)."""
 
 
 PACKAGE_ROOT: Final = Path(__file__).resolve().parents[1]
@@ -186,19 +188,20 @@ class Supervisor:
         liveliness keys that say they are subscribed."""
         c, keys = self.cfg, set()
         common = ["--connect", self.router, "--run", c.run, *self._zenoh_file()]
-        if c.record is not None:
-            self._spawn("record", ["record", *common, "--output", str(c.record.resolve())])
-            keys.add(self.keys.monitor_token("record"))
         if c.view_port is not None:
             self._spawn("view", ["view", *common, "--port", str(c.view_port)])
             keys.add(self.keys.monitor_token("view"))
         return keys
 
-    def wait_monitors(self, timeout_s: float = 10.0) -> None:
-        """After the run: let the recorder close its file by itself (it stops at the run's stop)."""
-        for ch in self.children:
-            if ch.role == "record":
-                self._wait_exit(ch.proc, self.clock.now() + timeout_s)
+    def wait_recording(self) -> None:
+        """After the run: let the world finish its recording (it decodes and derives after the run's stop,
+        ≈ 1 s of its time per minute of a 5 × 5 run) before the children are stopped — bounded."""
+        if self.cfg.record is None:
+            return
+        world = next(ch for ch in self.children if ch.role == "world")
+        limit = RECORDING_WAIT_S + self.cfg.scenario.duration_s
+        if not self._wait_exit(world.proc, self.clock.now() + limit):
+            _log.warning("the world did not finish the recording within %.0f s: stopping it", limit)
 
     def _common_args(self) -> list[str]:
         c = self.cfg
@@ -223,7 +226,12 @@ class Supervisor:
         c.scenario.core_backend()
         # the world applies the overrides and serves the scenario it runs: the agents fetch that one
         sets = [a for o in c.overrides for a in ("--set", o)]
-        self._spawn("world", ["world", c.scenario_ref, *self._common_args(), "--out", str(c.out_dir), *sets])
+        record = (
+            [] if c.record is None else ["--record", str(c.record.resolve())]
+        )  # the world records the run
+        self._spawn(
+            "world", ["world", c.scenario_ref, *self._common_args(), "--out", str(c.out_dir), *sets, *record]
+        )
         for i in range(c.scenario.N):
             if i not in c.skip_herders:
                 self._spawn_herder(i, f"herder-{i}")
@@ -309,7 +317,7 @@ class Supervisor:
                 bus.publish(self.keys.ctl_start, start.encode(), block=True)
                 self.started = True
                 summary = self._follow(bus, status_sub, stop_sub, progress)
-                self.wait_monitors()
+                self.wait_recording()
                 if self.traffic_sub is not None:
                     self._count_traffic()
                     summary["traffic"] = dict(self.traffic)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import multiprocessing
+import pickle
 import re
 import resource
 import statistics
@@ -163,6 +164,9 @@ def load_recorded_problems(path: str | Path) -> list[Array]:
 def _cvxpy_worker(conn: Connection, problems: list[Array], objective: str, memory_budget_mb: int) -> None:
     """Child process: cap the address space, then solve the problems one by one, reporting each."""
     failure: tuple[str, str] | None = None
+    # the report of a MemoryError, pickled while memory is still there: under the cap, pickling it (or
+    # anything) can fail again, and the parent would only see the child exit without a word
+    memory_report = pickle.dumps(("memory", f"MemoryError under RLIMIT_AS = {memory_budget_mb} MiB"))
     try:
         # import CVXPY and touch BLAS/LAPACK before the cap: the budget is for the solves, and OpenBLAS spins
         # (instead of failing) when it cannot allocate its first buffers
@@ -179,7 +183,10 @@ def _cvxpy_worker(conn: Connection, problems: list[Array], objective: str, memor
             conn.send(("ok", i, time.perf_counter() - t0, res.objective))
         conn.send(("done", ""))
     except MemoryError:
-        failure = ("memory", f"MemoryError under RLIMIT_AS = {memory_budget_mb} MiB")
+        with contextlib.suppress(Exception):
+            conn.send_bytes(memory_report)  # (what conn.send would write: the parent's recv unpickles it)
+        conn.close()
+        return
     except Exception as exc:  # reported to the parent, which decides; the child must not hang
         failure = ("error", f"{type(exc).__name__}: {exc}")
     # outside the handlers the traceback (and the solver's arrays it holds) is gone: memory to report with

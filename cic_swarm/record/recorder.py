@@ -57,7 +57,7 @@ class Tap:
         self.undecodable = 0
         self.run_ns = 0
         """The latest simulated time of any message so far (the log time of an in-process run)."""
-        self._later: list[tuple[bytes, int]] = []  # written, not yet decoded: (payload, log_ns)
+        self._later: list[tuple[bytes | Message, int]] = []  # written, not derived from: (sample, log_ns)
         self._later_bytes = 0
 
     def set_scenario(self, toml: str, source: str = "<recorded scenario>") -> None:
@@ -102,13 +102,19 @@ class Tap:
                 self.w.write_derived(topic, schema, blob, log_ns)
         return msg
 
-    def sample_later(self, key: str, payload: bytes | bytearray | memoryview, log_ns: int) -> str:
-        """Write one received sample as sent, now; decode it and derive from it in :meth:`catch_up`. Its
-        wire channel's type is its key's (the one type the key family carries); its publish time is its own
-        simulated time as it claims it. Returns the type the sample claims ("" if it is not a msgpack map)."""
+    def sample_later(
+        self, key: str, payload: bytes | bytearray | memoryview, log_ns: int, msg: Message | None = None
+    ) -> str:
+        """Write one received sample as sent, now; decode it (unless ``msg``, its decoded message, is given)
+        and derive from it in :meth:`catch_up`. Its wire channel's type is its key's (the one type the key
+        family carries); its publish time is its own simulated time as it claims it. Returns the type the
+        sample claims ("" if it is not a msgpack map)."""
         data = bytes(payload)
-        head = peek(data)
-        name, t, k = head if head is not None else ("", None, None)
+        if msg is not None:
+            name, t, k = msg.TYPE, getattr(msg, "t", None), getattr(msg, "k", None)
+        else:
+            head = peek(data)
+            name, t, k = head if head is not None else ("", None, None)
         if name == "scenario":
             self.sample(key, data, log_ns)  # the scenario it needs at once (a reply, seldom a sample)
             return name
@@ -118,7 +124,7 @@ class Tap:
             type_name = self.types[key] = FAMILY_TYPES[family[0]].TYPE if family is not None else "invalid"
         sim_t = message_time(name, t, k, self.scenario.dt_s if self.scenario else None)
         self.w.write_wire(key, data, type_name, log_ns, log_ns if sim_t is None else to_ns(sim_t))
-        self._later.append((data, log_ns))
+        self._later.append((data if msg is None else msg, log_ns))
         self._later_bytes += len(data)
         if self._later_bytes > DEFER_BYTES:
             self.catch_up()
@@ -129,11 +135,14 @@ class Tap:
         messages it gives rise to, at the samples' receive times."""
         later, self._later, self._later_bytes = self._later, [], 0
         for data, log_ns in later:
-            try:
-                msg = decode(data, run=self.run)
-            except DecodeError:
-                self.undecodable += 1
-                continue
+            if isinstance(data, bytes):
+                try:
+                    msg = decode(data, run=self.run)
+                except DecodeError:
+                    self.undecodable += 1
+                    continue
+            else:
+                msg = data
             if self.deriver is not None:
                 for topic, schema, blob in self.deriver.feed(msg):
                     self.w.write_derived(topic, schema, blob, log_ns)
@@ -196,6 +205,38 @@ def close_sim_recorder(tap: Tap, sub: Subscription[Any], clock: Clock, summary: 
     tap.finish()
     tap.w.add_metadata("cic_swarm.sim", {"wall_time_s": repr(summary.get("wall_time_s"))})
     tap.w.close()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# A process's own traffic (up --record: the world's)
+# ---------------------------------------------------------------------------------------------------------
+class ProcessRecorder:
+    """Records what one process sends and receives, from inside it (:attr:`Endpoint.tap
+    <cic_swarm.runtime.endpoint.Endpoint.tap>`): ``up --record`` records the world's traffic, which is the
+    whole run's — the world hears every pair, command and status and sends everything else — at no cost to
+    the network (a recorder of its own is one more receiver of every message: every publisher sends each
+    message once more). What the world does not subscribe to (a forged measurement to a herder) is not in
+    it; ``cic-swarm record`` hears everything. Log time = when the world received (or sent) it."""
+
+    def __init__(self, path: Path, run: str, scenario_toml: str, clock: Clock, source: str = "world") -> None:
+        self.clock = clock
+        self.writer = RecordingWriter(
+            path, clock.now, {"run": run, "source": source, "host": os.uname().nodename}
+        )
+        self.tap = Tap(self.writer, run)
+        self.tap.write_scenario(ScenarioDoc(run=run, toml=scenario_toml), to_ns(clock.wall()))
+
+    def __call__(self, key: str, payload: bytes, msg: Message | None) -> None:
+        self.tap.sample_later(key, payload, to_ns(self.clock.wall()), msg)
+
+    def close(self) -> None:
+        """Decode and derive what was written, and close the file (summary and footer)."""
+        if self.writer.closed:
+            return
+        try:
+            self.tap.finish(to_ns(self.clock.wall()))
+        finally:
+            self.writer.close()
 
 
 # ---------------------------------------------------------------------------------------------------------

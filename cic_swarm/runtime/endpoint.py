@@ -26,6 +26,7 @@ import collections
 import heapq
 import itertools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self, TypeAlias
@@ -41,6 +42,7 @@ from cic_swarm.transport.bus import (
     EventInbox,
     LivelinessEvent,
     Subscription,
+    key_intersects,
 )
 from cic_swarm.transport.keys import Family, Keys
 from cic_swarm.transport.messages import Command, Info, Limits, Measurement, Message, decode
@@ -114,6 +116,13 @@ class Endpoint:
         self._families: frozenset[str] = frozenset()
         self._held: list[tuple[float, int, tuple[str, Message]]] = []
         self._seq = itertools.count()
+        self.tap: Callable[[str, bytes, Message | None], None] | None = None
+        """Sees every sample as it crosses this endpoint, as bytes with its message (None where it does not
+        decode): a recording of this process's traffic — each one published, and each one received, whatever
+        the checks say of it, but for its own publications coming back (Zenoh delivers them to the process's
+        own matching subscriptions)."""
+        self._heard_back: dict[str, bool] = {}
+        self._echoes: collections.Counter[tuple[str, bytes]] = collections.Counter()
 
     def inject_faults(self, faults: LinkFaults, me: int, families: tuple[str, ...]) -> None:
         """Put the fault layer between the bus and this process (participant ``me``: a herder id, or
@@ -197,13 +206,16 @@ class Endpoint:
             return item
         key, payload = item
         if key in self._ignored:
+            self._tap_received(key, payload, None)
             return None
         if isinstance(payload, bytes):
             try:
                 msg = decode(payload, run=self.run, limits=self.limits)
             except DecodeError as exc:
+                self._tap_received(key, payload, None)
                 self._reject(key, exc)
                 return None
+            self._tap_received(key, payload, msg)
         else:  # an in-process run hands message objects over, already valid
             msg = payload
         error = check_key(self._family(key), key, msg)
@@ -242,6 +254,17 @@ class Endpoint:
             heapq.heappush(self._held, (due, next(self._seq), (key, msg)))
         return None
 
+    def _tap_received(self, key: str, payload: Any, msg: Message | None) -> None:
+        if self.tap is None or not isinstance(payload, bytes):
+            return
+        echo = (key, payload)
+        if echo in self._echoes:  # its own publication, tapped when it was sent
+            self._echoes[echo] -= 1
+            if self._echoes[echo] <= 0:
+                del self._echoes[echo]
+            return
+        self.tap(key, payload, msg)
+
     def add_check(self, check: Plausibility) -> None:
         """Run ``check`` on every event this endpoint accepts, after the authority rules (a rejection is
         counted by its reason like any other)."""
@@ -278,7 +301,24 @@ class Endpoint:
     # -- sending ----------------------------------------------------------------------------------------
     def publish(self, key: str, msg: Message, *, block: bool = False) -> None:
         """Send ``msg`` on ``key`` (encoded, or as the object itself on an in-process network)."""
-        self.bus.publish(key, msg if self._objects else msg.encode(), block=block)  # type: ignore[arg-type]
+        if self._objects:
+            self.bus.publish(key, msg, block=block)  # type: ignore[arg-type]
+            return
+        data = msg.encode()
+        if self.tap is not None:
+            self.tap(key, data, msg)
+            if self._hears(key):  # it comes back: not tapped twice
+                if len(self._echoes) > 256:  # (bounded, should a transport not deliver them back)
+                    self._echoes.clear()
+                self._echoes[key, data] += 1
+        self.bus.publish(key, data, block=block)
+
+    def _hears(self, key: str) -> bool:
+        """Whether a subscription of this endpoint matches ``key`` (its own publication comes back to it)."""
+        hears = self._heard_back.get(key)
+        if hears is None:
+            hears = self._heard_back[key] = any(key_intersects(sub.key, key) for sub in self._subs)
+        return hears
 
     # -- life cycle -------------------------------------------------------------------------------------
     def close(self) -> None:

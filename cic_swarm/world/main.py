@@ -53,6 +53,7 @@ from cic_swarm.transport.messages import (
     Info,
     Limits,
     Measurement,
+    Message,
     Roster,
     ScenarioDoc,
     Start,
@@ -718,8 +719,15 @@ def subscribe(endpoint: Endpoint) -> None:
     endpoint.subscribe_liveliness(k.alive_herders, history=True)
 
 
-def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict[str, Any]:
+def run_world(
+    config: WorldConfig,
+    bus: Bus,
+    clock: Clock | None = None,
+    *,
+    tap: Callable[[str, bytes, Message | None], None] | None = None,
+) -> dict[str, Any]:
     """Run the world of one run over ``bus`` until the end; returns the summary (also written to out_dir).
+    ``tap`` sees every sample the world receives or sends, as bytes (:attr:`Endpoint.tap`: ``up --record``).
 
     On any error the world tells the run (``world/status`` state ``failed`` with the reason) before raising.
     """
@@ -727,6 +735,7 @@ def run_world(config: WorldConfig, bus: Bus, clock: Clock | None = None) -> dict
     sc = config.scenario()
     doc = ScenarioDoc(run=config.run, toml=config.scenario_toml).encode()
     with Endpoint(bus, config.run, clock) as ep:
+        ep.tap = tap
         world = World(config, sc, ep)
         try:
             subscribe(ep)

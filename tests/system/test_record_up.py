@@ -46,7 +46,7 @@ def test_up_record_equals_sim_record_and_every_message_decodes(tmp_path: Path) -
                 topics[channel.topic] = schema.name
     assert {family(k): v for k, v in topics.items()} == FAMILIES
     up, sim = read_recording(up_file), read_recording(sim_file)
-    assert not up.truncated and up.info["source"] == "record" and up.run == "rec-up"
+    assert not up.truncated and up.info["source"] == "world" and up.run == "rec-up"  # the world records it
     a, b = wire_streams(up), wire_streams(sim)
     assert sorted(a) == sorted(b)
     for key in sorted(a):  # the same messages, in the same order per channel, at the same simulated times

@@ -86,3 +86,30 @@ def test_an_ignored_key_is_dropped_undecoded() -> None:
     ep.ignore(K.herder_cmd(0))
     net.bus("x").publish(K.herder_cmd(0), b"not even msgpack")
     assert ep.try_next() is None and ep.rejected_total == 0
+
+
+def test_the_tap_sees_every_sample_sent_and_received_once_valid_or_not() -> None:
+    ep, net = endpoint()
+    ep.subscribe(K.ctl_all, Stop, tag="ctl")
+    seen: list[tuple[str, bytes, str | None]] = []
+    ep.tap = lambda key, data, msg: seen.append((key, data, None if msg is None else msg.TYPE))
+    herder = net.bus("herder")
+    herder.publish(K.herder_cmd(1), cmd(1))
+    herder.publish(K.herder_cmd(3), cmd(1))  # rejected (identity): decoded, recorded all the same
+    herder.publish(K.herder_cmd(2), b"\x81\xa1v\x02")  # does not decode: recorded as sent
+    stop = Stop(run="r", reason="done")
+    ep.publish(K.ctl_stop, stop)  # heard back on ctl/**: tapped once, when sent
+    ep.publish(K.world_status, Stop(run="r", reason="x"))  # not heard back: tapped when sent
+    while ep.try_next() is not None:
+        pass
+    assert seen == [  # sent: at once; received: as handled
+        (K.ctl_stop, stop.encode(), "stop"),
+        (K.world_status, Stop(run="r", reason="x").encode(), "stop"),
+        (K.herder_cmd(1), cmd(1), "cmd"),
+        (K.herder_cmd(3), cmd(1), "cmd"),
+        (K.herder_cmd(2), b"\x81\xa1v\x02", None),
+    ]
+    herder.publish(K.ctl_stop, stop.encode())  # the same bytes from someone else, later: recorded
+    while ep.try_next() is not None:
+        pass
+    assert seen[-1] == (K.ctl_stop, stop.encode(), "stop") and len(seen) == 6

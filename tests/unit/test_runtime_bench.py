@@ -70,3 +70,29 @@ def test_embedded_ring_scenario_is_the_generator_s() -> None:
 def test_repeat_must_be_positive() -> None:
     with pytest.raises(ValueError, match="repeat must be >= 1"):
         run_runtime_bench((3,), 1.0, repeat=0)
+
+
+def test_the_record_bench_table_shows_medians_cost_and_every_run() -> None:
+    from cic_swarm.bench.record import render_record_table, run_record_bench
+
+    runs = {
+        "without": [{"run_s": 3.0, "up_s": 7.0}, {"run_s": 2.0, "up_s": 6.0}],
+        "with": [{"run_s": 3.3, "up_s": 7.7}, {"run_s": 2.2, "up_s": 6.6}],
+    }
+    result = {
+        "scenario": "s",
+        "mode": "lockstep",
+        "pairs": 2,
+        "runs": runs,
+        "run_s": {"without": 2.5, "with": 2.75, "cost": 0.1},
+        "up_s": {"without": 6.5, "with": 7.15, "cost": 0.1},
+        "wire_messages": 10,
+        "derived_messages": 4,
+        "file_mib": 0.5,
+    }
+    console = Console(record=True, width=200)
+    console.print(render_record_table(result))
+    text = console.export_text()
+    assert "+10.0%" in text and "3.00, 2.00 / 3.30, 2.20" in text and "10 wire + 4 derived" in text
+    with pytest.raises(ValueError, match="pairs must be >= 1"):
+        run_record_bench("paper-cic-5x5-inverse", 0)

@@ -97,7 +97,7 @@ class UpConfig:
     count_traffic: bool = False  # benchmarks: subscribe to the whole run and count messages and bytes
     skip_herders: tuple[int, ...] = ()  # testing the roster deadline: herders not to start here
     zenoh_config: Path | None = None  # a Zenoh JSON5 file for every child (their flags override it)
-    record: Path | None = None  # a `record` child writes the run to this MCAP file
+    record: Path | None = None  # the world records the run to this MCAP file (world --record)
     view_port: int | None = None  # a `view` child serves the live Foxglove WebSocket on this port
     tls_dir: Path | None = None  # a `cic-swarm certs` folder: every child runs mutual TLS with its role's
     python: str = sys.executable

@@ -102,14 +102,23 @@ def test_ic_law_equals_the_reference(case: tuple[HerdModel, Array, Array], seed:
     fast = FAST.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xd, xdd)
     ref = REF.ic_law_from_jacobians(f, J_fx, J_u, gains, x, x_ref, xd, xdd)
     assert fast.shape == ref.shape == u.shape
-    # Relative to the solve's right-hand side (F1 e + F2 ė − J_x f …) over σ_min(J_u), not to the command it
-    # yields. OPEN (issue 13): hypothesis found x = (0, −1.25), (0, −3), u = (0, −2.125) (the herder midway
-    # between two evaders, seed 0) where fast and reference differ by 9.6e-12 absolute — 1.0e-12 of that
-    # scale, 2.5e-11 of the command — more than the damped solve's conditioning (κ = 4) explains; the
-    # bound here is 1e-11 of the scale until it is understood (whole-run summaries agree to ≤ 5e-13).
-    rhs = (gains.F2 + gains.F1) * float(np.abs(x - x_ref).max()) + float(np.abs(J_fx @ f.ravel()).max())
-    sigma_min = float(np.linalg.svd(J_u.reshape(J_u.shape[0], -1), compute_uv=False).min(initial=np.inf))
-    assert close(fast, ref, rtol=1e-11, scale=rhs / max(sigma_min, 1e-3))
+    # Both solve the damped system A w = rhs, A = J_u J_uᵀ + λ I (p = 2M rows), by Cholesky, and return
+    # J_uᵀ w. A backward-stable solve returns the w of A + E with ‖E‖ ≲ ε ‖A‖, so each result is off by
+    # ≲ ε ‖J_uᵀ A⁻¹‖ ‖A‖ ‖w‖ — and w is large where 2M > 2N (more evader coordinates than herder inputs: J_u J_uᵀ
+    # is singular, only λ lifts it, and the right-hand side's part outside J_u's range grows by 1/λ in w before
+    # J_uᵀ takes it away again). The case hypothesis found, kept above (a herder midway between two evaders:
+    # κ(A) = 1.8e4, ‖w‖ = 9e4), differs by 9.6e-12 (2.5e-11 of the command) against 1.7e-10 from this bound.
+    ydot_ref = xd.reshape(-1)
+    h = f + gains.F1 * (x - x_ref).reshape(-1) - ydot_ref
+    rhs = -gains.F2 * h - (J_fx @ f + gains.F1 * f)
+    if ff:
+        rhs = rhs + gains.F1 * ydot_ref + xdd.reshape(-1)
+    Ju = J_u.reshape(J_u.shape[0], -1)
+    A = Ju @ Ju.T + gains.damping * np.eye(Ju.shape[0])
+    w = np.linalg.solve(A, rhs)
+    gain = float(np.linalg.norm(np.linalg.solve(A, Ju), 2))  # ‖J_uᵀ A⁻¹‖ (A symmetric)
+    bound = 8 * np.finfo(float).eps * gain * float(np.linalg.norm(A, 2)) * float(np.linalg.norm(w))
+    assert float(np.abs(fast - ref).max()) <= bound + 1e-15, (np.abs(fast - ref).max(), bound)
 
 
 @settings(max_examples=100, deadline=None)

@@ -461,17 +461,25 @@ _OBJECTIVE_CODES = {"trace_cov": 0, "logdet": 1, "trace_info": -1}
 
 def _call(kernel: Any, *args: Any) -> Any:
     """``kernel(*args)``; arrays that its signature does not take as they are (a non-contiguous view, another
-    dtype) are made C-contiguous float64 first — a copy only on that slow path."""
+    dtype) are made C-contiguous float64 first — a copy only on that slow path. A Ctrl-C that lands while a
+    kernel calls back into Python (numba unpickles its constants there) reaches numba as an exception set
+    under a result — a ``SystemError`` caused by the ``KeyboardInterrupt``: it is raised as the interrupt it is."""
     try:
-        return kernel(*args)
-    except TypeError:  # numba: "No matching definition for argument type(s) ..."
-        fixed = [
-            np.ascontiguousarray(a, dtype=np.int64 if a.dtype.kind in "iu" else np.float64)
-            if isinstance(a, np.ndarray)
-            else a
-            for a in args
-        ]
-        return kernel(*fixed)
+        try:
+            return kernel(*args)
+        except TypeError:  # numba: "No matching definition for argument type(s) ..."
+            fixed = [
+                np.ascontiguousarray(a, dtype=np.int64 if a.dtype.kind in "iu" else np.float64)
+                if isinstance(a, np.ndarray)
+                else a
+                for a in args
+            ]
+            return kernel(*fixed)
+    except SystemError as exc:
+        cause = exc.__cause__ or exc.__context__
+        if isinstance(cause, KeyboardInterrupt):
+            raise cause from None
+        raise
 
 
 BACKENDS: tuple[str, ...] = ("fast", "reference")

@@ -288,3 +288,23 @@ def test_fused_plan_equals_the_steps_one_by_one(name: str, feedforward: bool) ->
 def test_reference_core_has_no_fused_plan() -> None:
     sc = load_scenario("paper-cic-5x5-inverse")
     assert REF.ic_plan(sc.herd_model(), sc.gains(), None) is None  # type: ignore[arg-type]
+
+
+def test_a_ctrl_c_inside_a_kernel_is_the_interrupt_not_an_internal_error() -> None:
+    """numba turns a KeyboardInterrupt raised while a kernel calls back into Python into ``SystemError: …
+    returned a result with an exception set`` (seen: Ctrl-C of `sim` ended as exit 3, "a bug in cic-swarm")."""
+    from cic_swarm.core.backend import _call
+
+    def interrupted(*_args: object) -> None:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as e:
+            raise SystemError("CPUDispatcher(<function k>) returned a result with an exception set") from e
+
+    def broken(*_args: object) -> None:
+        raise SystemError("a real one")
+
+    with pytest.raises(KeyboardInterrupt):
+        _call(interrupted, np.zeros(2))
+    with pytest.raises(SystemError, match="a real one"):
+        _call(broken, np.zeros(2))

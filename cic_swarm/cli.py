@@ -19,7 +19,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from cic_swarm.errors import CicError, ConfigError
+from cic_swarm.errors import CicError, ConfigError, RunError
 from cic_swarm.runtime.modes import MODES, get_mode
 from cic_swarm.scenario import DEFAULT_SCENARIO, embedded_scenarios, load_scenario
 
@@ -741,7 +741,7 @@ def agent(
     ] = 300.0,
 ) -> None:
     """One herder process: fetches the scenario from the world, estimates, fuses, runs IC, commands itself."""
-    from cic_swarm.agent.main import AgentConfig, run_agent
+    from cic_swarm.agent.main import RECONNECTS, AgentConfig, WorldUnreachable, run_agent
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
@@ -752,8 +752,15 @@ def agent(
             )
         cfg = AgentConfig(run=run, herder=id, join_timeout_s=join_timeout, seed=seed)
         conf = _bus_config("peer", listen, connect, zenoh_config, multicast, tls, f"herder-{id}")
-        with ZenohBus(conf) as bus:
-            ticks = run_agent(cfg, bus)
+        for attempt in range(1, RECONNECTS + 2):
+            try:
+                with ZenohBus(conf) as bus:
+                    ticks = run_agent(cfg, bus)
+                break
+            except WorldUnreachable as e:  # a session Zenoh will not mend: a fresh one, and join again
+                if attempt > RECONNECTS:
+                    raise RunError(f"{e}, after {RECONNECTS} fresh sessions") from None
+                err_console.print(f"{e}: opening a fresh session to join again ({attempt}/{RECONNECTS})")
         console.print(f"herder {id} of run {run}: processed {ticks} ticks")
         return 0
 

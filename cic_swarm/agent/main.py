@@ -66,9 +66,28 @@ class AgentConfig:
     herder: int
     join_timeout_s: float = 60.0  # scenario fetch, start and roster
     tick_timeout_s: float = 10.0  # no tick (nor news of the world's token) this long → the world is gone
+    reconnect_after_s: float = (
+        5.0  # running: the world's token gone this long (realtime: or no tick) → reopen
+    )
     linger_s: float = 5.0  # after the last tick, wait this long for the world's stop
     timing: Timing = field(default_factory=Timing)
     seed: int | None = None
+
+
+AWAKE_S = 1.0
+"""A running herder wakes at least this often (a deadline of its own), so that ..."""
+PAUSE_S = 2.5
+"""... one that handled nothing for this long was not running: frozen, or starved of CPU."""
+RECONNECTS = 3
+"""How many fresh sessions a herder process opens after :class:`WorldUnreachable` before it gives up."""
+
+
+class WorldUnreachable(RunError):
+    """A running herder has not seen the world's token for :attr:`AgentConfig.reconnect_after_s` — or, in
+    realtime, where ticks come every dt, no tick for that long: its session may be one Zenoh will not mend (a
+    thawed process's, seen about once in ten realtime freezes: it heard nothing of the world again, with or
+    without its token going). The process entry opens a fresh session and joins again — as a restarted herder
+    does (`cic-swarm agent`)."""
 
 
 @dataclass
@@ -140,6 +159,8 @@ class Agent:
         self._closed: PendingRound | None = None  # the round finish_round took last
         self._deadline = self.clock.now() + config.join_timeout_s
         self._last_tick = self.clock.now()
+        self._world_gone_at: float | None = None  # running: when the world's token went (None: it is there)
+        self._active = self.clock.now()  # when this process last handled anything (see _woke)
         endpoint.add_check(AgentGuard(self))  # ticks, stops, pairs the world or a neighbour cannot have sent
 
     # -- the reactor ------------------------------------------------------------------------------------
@@ -148,6 +169,7 @@ class Agent:
         return self.state == "done"
 
     def handle(self, event: Event) -> None:
+        self._woke(self.clock.now())
         if isinstance(event, LivelinessEvent):
             self._on_alive(event)
             return
@@ -187,10 +209,22 @@ class Agent:
     def deadline(self) -> float | None:
         if self.state == "running":
             tick_due = self._last_tick + self.cfg.tick_timeout_s
+            if (gone := self._world_gone()) is not None:
+                tick_due = min(tick_due, gone + self.cfg.reconnect_after_s)
+            tick_due = min(tick_due, self._active + AWAKE_S)  # (a wake-up a second: see _woke)
             return tick_due if self.pending is None else min(tick_due, self.pending.deadline)
         return None if self.state == "done" else self._deadline
 
+    def _woke(self, now: float) -> None:
+        """A process that did not run for :data:`PAUSE_S` (frozen, or starved of CPU) counts the world's silence
+        from now: what it did not hear while it was not running says nothing about its session yet."""
+        if now - self._active > PAUSE_S and self.state == "running":
+            log.warning("herder %d: did not run for %.1f s", self.i, now - self._active)
+            self._last_tick = max(self._last_tick, now)
+        self._active = now
+
     def on_time(self, now: float) -> None:
+        self._woke(now)
         if self.state == "starting":
             if self.policy is None:
                 raise RunError(f"herder {self.i}: no start within {self.cfg.join_timeout_s:g} s")
@@ -202,8 +236,19 @@ class Agent:
             self.state = "done"
         elif self.pending is not None and now >= self.pending.deadline:
             self._pump_round()
+        elif (gone := self._world_gone()) is not None and now >= gone + self.cfg.reconnect_after_s:
+            what = "token has been gone" if self._world_gone_at is not None else "ticks have stopped"
+            raise WorldUnreachable(
+                f"herder {self.i}: the world's {what} for {self.cfg.reconnect_after_s:g} s"
+            )
         elif now >= self._last_tick + self.cfg.tick_timeout_s:
             raise RunError(f"herder {self.i}: no tick from the world for {self.cfg.tick_timeout_s:g} s")
+
+    def _world_gone(self) -> float | None:
+        """Since when the world seems gone to a running herder: its token went, or (realtime) its last tick."""
+        if self._world_gone_at is not None:
+            return self._world_gone_at
+        return self._last_tick if self.policy is not None and self.policy.periodic else None
 
     # -- joining ----------------------------------------------------------------------------------------
     def _on_start(self, start: Start) -> None:
@@ -223,6 +268,7 @@ class Agent:
                 # news of the link: the tick timeout counts from here, so a thawed herder whose session the
                 # router closed (its lease ran out) has a whole timeout to connect again
                 self._last_tick = self.clock.now()
+                self._world_gone_at = None if ev.alive else self.clock.now()
                 log.warning("herder %d: the world's token %s", self.i, "is back" if ev.alive else "is gone")
         elif ev.alive:
             self.alive.add(j)
@@ -578,4 +624,13 @@ def run_agent(config: AgentConfig, bus: Bus, clock: Clock | None = None) -> int:
         return agent.processed
 
 
-__all__ = ["Agent", "AgentConfig", "PendingRound", "TeamCommand", "horizon", "run_agent"]
+__all__ = [
+    "RECONNECTS",
+    "Agent",
+    "AgentConfig",
+    "PendingRound",
+    "TeamCommand",
+    "WorldUnreachable",
+    "horizon",
+    "run_agent",
+]

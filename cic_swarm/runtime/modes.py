@@ -104,6 +104,10 @@ class WorldPolicy(Protocol):
 
 
 class AgentPolicy(Protocol):
+    periodic: bool
+    """Whether the world's ticks come every dt whatever happens (realtime): a herder that hears none for a
+    while has lost the world; in lockstep the world may wait a long time for another herder."""
+
     def begin(self, agent: HerderSteps) -> None: ...
     def stale(self, agent: HerderSteps, tick: Tick) -> bool: ...
     def on_tick(self, agent: HerderSteps, tick: Tick) -> None: ...
@@ -180,6 +184,8 @@ class LockstepWorld:
 
 class LockstepAgent:
     """At a round tick: fuse the round (bounded wait), then command to the next round tick; else command."""
+
+    periodic = False
 
     def __init__(self, timing: Timing) -> None:
         self.wait_s = timing.lockstep_round_wait_s
@@ -271,6 +277,8 @@ class RealtimeAgent:
     """Commands never wait for gossip: at a round tick the plan from the prior is already with the world
     (only the first round commands first); the round is fused on its prior when its pairs are in (or at a
     short deadline) and the plan is sent again from the posterior."""
+
+    periodic = True
 
     def __init__(self, timing: Timing) -> None:
         self.wait_s = timing.realtime_round_wait_s

@@ -159,11 +159,12 @@ def test_the_world_publishes_the_truth_at_10_hz_for_monitors() -> None:
 def test_a_thawed_herder_whose_link_comes_back_late_keeps_waiting_for_it_and_rejoins() -> None:
     """SIGSTOP in ``up``: the router's lease on the frozen herder runs out, so the world drops it, and at the
     thaw the herder's own session finds itself closed (the world's token is gone to it) and needs a while to
-    connect again. Here, on virtual time: frozen 2 → 10 s, cut off from everything 2 → 15 s (longer after the
-    last tick than the herder's 10 s tick timeout). The world's token going is news of the link: the herder
-    waits a whole timeout from there, gets the ticks again and is taken back."""
+    connect again. Here, on virtual time: frozen 2 → 10 s, cut off from everything 2 → 14 s (longer after the
+    last tick than the herder's 10 s tick timeout, shorter after the thaw than its 5 s reconnect bound). The
+    world's token going is news of the link: the herder waits from there, gets the ticks again and is taken
+    back."""
     sc = loads_scenario(short("paper-cic-5x5-inverse", 20.0), "paper-cic-5x5-inverse")
-    cut = (2.0, 15.0)
+    cut = (2.0, 14.0)
 
     def delay(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
         return None if "herder-1" in (sender, receiver) and cut[0] <= now < cut[1] else LATENCY_S
@@ -188,3 +189,62 @@ def test_a_thawed_herder_whose_link_comes_back_late_keeps_waiting_for_it_and_rej
     lead = get_mode("realtime").start_lead_s  # the run's t = 0 is this long after the virtual clock's 0
     assert cut[1] - lead <= back < cut[1] - lead + 0.5  # at its first command after the link's return
     assert herder.done
+
+
+def test_a_herder_that_does_not_hear_the_world_again_asks_for_a_fresh_session() -> None:
+    """The world's token gone for ``reconnect_after_s`` (5 s) while running: WorldUnreachable, on which the
+    process entry (`cic-swarm agent`) opens a fresh session and joins again (a session Zenoh did not mend)."""
+    from cic_swarm.agent.main import WorldUnreachable
+
+    sc = loads_scenario(short("paper-cic-5x5-inverse", 20.0), "paper-cic-5x5-inverse")
+    swarm = build_swarm(sc, mode="realtime", delay=lambda *_: LATENCY_S)
+    herder = swarm.agents[1]
+    swarm.runner.run(until_s=2.0)
+    swarm.runner.freeze(herder)  # (it stops hearing anything; its deadlines stay ours to drive)
+    herder.handle(LivelinessEvent(herder.keys.alive_world, alive=False))
+    gone = swarm.clock.now()
+    assert herder.deadline() is not None and herder.deadline() <= gone + 5.0  # type: ignore[operator]
+    swarm.clock.advance_to(gone + 4.9)
+    herder.on_time(swarm.clock.now())  # (its round's deadline, nothing else)
+    swarm.clock.advance_to(gone + 5.0)
+    with pytest.raises(WorldUnreachable, match="gone for 5 s"):
+        herder.on_time(swarm.clock.now())
+
+
+def test_a_realtime_herder_that_hears_no_tick_for_5_s_asks_for_a_fresh_session_lockstep_waits() -> None:
+    """Realtime ticks come every dt: none for 5 s while the herder runs, with the world's token still there (a
+    session that hears nothing any more, seen after a thaw), is WorldUnreachable too. A lockstep world may
+    wait far longer for another herder (a restart: 30 s), so there only the token's going counts (and the
+    10 s tick timeout). Here everything to herder 1 is lost from t = 1 s on."""
+    from cic_swarm.agent.main import WorldUnreachable
+    from cic_swarm.errors import RunError
+
+    def deaf(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
+        return None if receiver == "herder-1" and now >= 1.0 else LATENCY_S
+
+    for mode in ("realtime", "lockstep"):
+        sc = loads_scenario(short("paper-cic-5x5-inverse", 20.0), "paper-cic-5x5-inverse")
+        swarm = build_swarm(sc, mode=mode, delay=deaf)
+        with pytest.raises(RunError) as got:
+            swarm.runner.run(until_s=15.0)
+        if mode == "realtime":
+            assert isinstance(got.value, WorldUnreachable) and "ticks have stopped for 5 s" in str(got.value)
+            assert 5.9 <= swarm.clock.now() <= 6.6  # its last tick just before 1 s, plus 5 s
+        else:
+            assert not isinstance(got.value, WorldUnreachable) and "no tick from the world for 10 s" in str(
+                got.value
+            )
+
+
+def test_a_herder_that_did_not_run_counts_the_world_s_silence_from_when_it_runs_again() -> None:
+    """Frozen (or starved) longer than PAUSE_S: its first event or deadline after it runs again restarts the
+    count — the ticks it could not take say nothing of its session yet."""
+    sc = loads_scenario(short("paper-cic-5x5-inverse", 20.0), "paper-cic-5x5-inverse")
+    swarm = build_swarm(sc, mode="realtime", delay=lambda *_: LATENCY_S)
+    herder = swarm.agents[1]
+    swarm.runner.run(until_s=1.0)
+    swarm.runner.freeze(herder)
+    swarm.clock.advance_to(7.0)  # frozen 6 s: more than the 5 s reconnect bound since its last tick
+    herder.on_time(swarm.clock.now())  # no WorldUnreachable: it just woke
+    due = herder.deadline()
+    assert due is not None and due > 7.0

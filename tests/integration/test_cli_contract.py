@@ -203,3 +203,42 @@ def test_a_run_within_its_tolerance_that_misses_another_bar_is_not_a_success(tmp
         "SUCCESS" not in verdict and "FAILED a bar of the scenario (moving-reference tracking RMS)" in verdict
     )
     assert "missed" in r.output
+
+
+def test_an_agent_that_loses_the_world_opens_a_fresh_session_and_joins_again(monkeypatch: Any) -> None:
+    """`cic-swarm agent`: WorldUnreachable (the world's token gone 5 s while running) → a fresh session and a
+    join like a restart's, at most RECONNECTS times; then a one-line error."""
+    import cic_swarm.agent.main as agent_main
+    import cic_swarm.transport.zenoh_bus as zenoh_bus
+
+    opened: list[object] = []
+
+    class FakeBus:
+        def __init__(self, conf: object) -> None:
+            opened.append(conf)
+
+        def __enter__(self) -> FakeBus:
+            return self
+
+        def __exit__(self, *exc: object) -> None:
+            pass
+
+    outcomes: list[int | None] = [None, None, 7]  # unreachable twice, then a whole run
+
+    def fake_run_agent(cfg: object, bus: object) -> int:
+        got = outcomes.pop(0) if outcomes else None
+        if got is None:
+            raise agent_main.WorldUnreachable("herder 0: the world's token has been gone for 5 s")
+        return got
+
+    monkeypatch.setattr(zenoh_bus, "ZenohBus", FakeBus)
+    monkeypatch.setattr(agent_main, "run_agent", fake_run_agent)
+    args = ["agent", "--run", "r1", "--id", "0", "--connect", "tcp/127.0.0.1:9"]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert len(opened) == 3 and "processed 7 ticks" in r.output
+    assert "opening a fresh session to join again (2/3)" in " ".join(r.output.split())
+    opened.clear()
+    r = CliRunner().invoke(app, args)  # never reachable: gives up after RECONNECTS fresh sessions
+    assert r.exit_code != 0 and len(opened) == agent_main.RECONNECTS + 1
+    assert f"after {agent_main.RECONNECTS} fresh sessions" in " ".join(r.output.split())

@@ -77,7 +77,9 @@ def test_a_frozen_herder_is_taken_back_in_realtime(tmp_path: Path) -> None:
     log = (tmp_path / "freeze-rt" / "logs" / "herder-1.log").read_text(encoding="utf-8")
     assert ("herder_rejoined", 1) in events(s), (s["events"], log[-3000:])
     (back,) = [e for e in s["events"] if e["event"] == "herder_rejoined"]  # type: ignore[attr-defined]
-    assert 10.0 <= back["t"] < 12.0  # at its first command after the thaw (generous for a loaded machine)
+    # at its first command after the thaw — or, when Zenoh does not mend its session (1 run in 6–12 here),
+    # after its 5 s reconnect bound, a fresh session and a join like a restart's (generous for a loaded machine)
+    assert 10.0 <= back["t"] < 22.0, back
     (rounds,) = s["estimation"]["reconverge_rounds"]  # type: ignore[index]
     assert rounds["rounds"] is not None and rounds["rounds"] <= 5, rounds
     # It herds on — how well is CIC's own business, and timing decides it in realtime: 20 runs of this on

@@ -263,7 +263,10 @@ def test_large_message_round_trip(zenoh_pair: tuple[ZenohBus, ZenohBus]) -> None
     info = Info(K.run, 1, 4, 10, rng.normal(size=2), pair)
     sub = b.subscribe(K.herders("info"))
     assert a.wait_matching(K.herder_info(4), DEADLINE_S)
-    a.publish(K.herder_info(4), info.encode())
+    # the size is under test, not the congestion policy: with DROP (the default) a loaded machine's Zenoh may
+    # drop the fragments of one ~100 kB message whose queue stays full past its wait (seen once, with two
+    # busy processes beside the suite) — a run fuses without that pair; here the message must get through
+    a.publish(K.herder_info(4), info.encode(), block=True)
     (key, payload) = recv_n(sub, 1)[0]
     assert key == K.herder_info(4)
     assert decode(payload, run=K.run, expect=Info, limits=Limits(m, n)) == info

@@ -66,9 +66,8 @@ class AgentConfig:
     herder: int
     join_timeout_s: float = 60.0  # scenario fetch, start and roster
     tick_timeout_s: float = 10.0  # no tick (nor news of the world's token) this long → the world is gone
-    reconnect_after_s: float = (
-        5.0  # running: the world's token gone this long (realtime: or no tick) → reopen
-    )
+    # running: the world's token gone this long (realtime: or no tick) → WorldUnreachable (a fresh session)
+    reconnect_after_s: float = 5.0
     linger_s: float = 5.0  # after the last tick, wait this long for the world's stop
     timing: Timing = field(default_factory=Timing)
     seed: int | None = None

@@ -184,8 +184,8 @@ class Supervisor:
                 clock.sleep_until(clock.now() + 0.1)
 
     def start_monitors(self) -> set[str]:
-        """The ``record`` and ``view`` children (before the run's processes: they must hear all of it); the
-        liveliness keys that say they are subscribed."""
+        """The ``view`` child (before the run's processes: it must hear all of it); the liveliness keys that
+        say it is subscribed. (``--record`` is the world's: ``world --record``.)"""
         c, keys = self.cfg, set()
         common = ["--connect", self.router, "--run", c.run, *self._zenoh_file()]
         if c.view_port is not None:

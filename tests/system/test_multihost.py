@@ -9,9 +9,9 @@ reason) where namespaces cannot be made.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -201,10 +201,15 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
             90.0,
             "the world's start",
         )
-        # The fault's own timing, not waits for a condition: the cut comes 1.5 s into the run and lasts 3 s.
-        time.sleep(1.5)
+        # The cut comes once the run is under way and lasts until the world has lost a far herder (about one
+        # 2.5 s lease): the loss is what the heal is tested against, so it is waited for, not timed.
         _ip("-n", ns_a, "link", "set", dev_a, "down")
-        time.sleep(3.0)
+        far_lost = re.compile(r"herder [234] .*holding its body still")
+        wait_for(
+            lambda: far_lost.search((logs / "world.log").read_text(errors="replace")) is not None,
+            60.0,
+            "the world to lose a herder across the cut",
+        )
         _ip("-n", ns_a, "link", "set", dev_a, "up")
         code = world.wait(240)
         assert code in (0, 1), (logs / "world.log").read_text()

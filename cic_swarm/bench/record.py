@@ -17,7 +17,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from cic_swarm.bench.runtime import _up
+from cic_swarm.bench.runtime import up_once
 from cic_swarm.record.mcapio import read_recording
 from cic_swarm.scenario import load_scenario, scenario_text
 
@@ -45,7 +45,7 @@ def run_record_bench(
                 run_dir = Path(tmp) / f"{how}-{r}"
                 mcap = Path(tmp) / f"{r}.mcap" if how == "with" else None
                 t0 = time.monotonic()
-                s = _up(path, sc, run_dir, mode, count_traffic=False, record=mcap)
+                s = up_once(path, sc, run_dir, mode, count_traffic=False, record=mcap)
                 runs[how].append({"run_s": s["wall_time_s"], "up_s": time.monotonic() - t0})
                 if mcap is not None and not recorded:
                     rec = read_recording(mcap, derived=True)

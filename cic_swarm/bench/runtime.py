@@ -116,7 +116,7 @@ def run_runtime_bench(
                         )
                         tls = certs if v == "tls" else None
                         out = Path(tmp) / f"{n}-{core}-{mode}-{v}-{r}"
-                        runs[v].append(_up(path, sc, out, mode, count_traffic=False, tls_dir=tls))
+                        runs[v].append(up_once(path, sc, out, mode, count_traffic=False, tls_dir=tls))
                 for v in variants:
                     tls = certs if v == "tls" else None
                     _cell(by_variant[v], mode, runs[v], sc, n, duration_s, sim, path, Path(tmp), console, tls)
@@ -168,7 +168,7 @@ def _cell(
         console.print(
             f"[bold]{n} herders[/bold]: up --mode lockstep over {row['transport']}, counting the traffic …"
         )
-        counted = _up(
+        counted = up_once(
             path,
             sc,
             tmp / f"{n}-{row['core']}-counted-{row['transport']}",
@@ -183,7 +183,7 @@ def _cell(
         row[mode]["msg_per_sim_s"] = traffic["messages"] / duration_s
 
 
-def _up(
+def up_once(
     path: Path,
     sc: Scenario,
     out: Path,
@@ -193,6 +193,8 @@ def _up(
     tls_dir: Path | None = None,
     record: Path | None = None,
 ) -> dict[str, Any]:
+    """One ``cic-swarm up`` of the scenario at ``path`` on a free loopback router (``tls_dir``: over mutual
+    TLS; ``record``: with ``--record``); its summary."""
     from cic_swarm.supervisor import UpConfig, run_up
     from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
 

@@ -88,7 +88,7 @@ class Tap:
                 self.undecodable += 1
         else:
             msg, data = payload, payload.encode()
-        type_name = self.types.setdefault(key, msg.TYPE if msg is not None else "invalid")
+        type_name = self._channel_type(key, msg)
         if isinstance(msg, ScenarioDoc):
             self.set_scenario(msg.toml)
         t = None if msg is None else sim_time_s(msg, self.scenario.dt_s if self.scenario else None)
@@ -106,9 +106,9 @@ class Tap:
         self, key: str, payload: bytes | bytearray | memoryview, log_ns: int, msg: Message | None = None
     ) -> str:
         """Write one received sample as sent, now; decode it (unless ``msg``, its decoded message, is given)
-        and derive from it in :meth:`catch_up`. Its wire channel's type is its key's (the one type the key
-        family carries); its publish time is its own simulated time as it claims it. Returns the type the
-        sample claims ("" if it is not a msgpack map)."""
+        and derive from it in :meth:`catch_up`. Its wire channel's type: :meth:`_channel_type`; its publish
+        time is its own simulated time as it claims it. Returns the type the sample claims ("" if it is not a
+        msgpack map)."""
         data = bytes(payload)
         if msg is not None:
             name, t, k = msg.TYPE, getattr(msg, "t", None), getattr(msg, "k", None)
@@ -118,10 +118,7 @@ class Tap:
         if name == "scenario":
             self.sample(key, data, log_ns)  # the scenario it needs at once (a reply, seldom a sample)
             return name
-        type_name = self.types.get(key)
-        if type_name is None:
-            family = self.keys.family(key)
-            type_name = self.types[key] = FAMILY_TYPES[family[0]].TYPE if family is not None else "invalid"
+        type_name = self._channel_type(key, msg)
         sim_t = message_time(name, t, k, self.scenario.dt_s if self.scenario else None)
         self.w.write_wire(key, data, type_name, log_ns, log_ns if sim_t is None else to_ns(sim_t))
         self._later.append((data if msg is None else msg, log_ns))
@@ -129,6 +126,20 @@ class Tap:
         if self._later_bytes > DEFER_BYTES:
             self.catch_up()
         return name
+
+    def _channel_type(self, key: str, msg: Message | None) -> str:
+        """The message type of ``key``'s wire channel, fixed at its first sample: the one type its key family
+        carries; off the families, the first sample's decoded type (``invalid`` if it did not decode)."""
+        type_name = self.types.get(key)
+        if type_name is None:
+            family = self.keys.family(key)
+            type_name = (
+                FAMILY_TYPES[family[0]].TYPE
+                if family is not None
+                else (msg.TYPE if msg is not None else "invalid")
+            )
+            self.types[key] = type_name
+        return type_name
 
     def catch_up(self) -> None:
         """Decode what :meth:`sample_later` wrote (counting what does not decode) and write the derived

@@ -741,7 +741,7 @@ def agent(
     ] = 300.0,
 ) -> None:
     """One herder process: fetches the scenario from the world, estimates, fuses, runs IC, commands itself."""
-    from cic_swarm.agent.main import RECONNECTS, AgentConfig, WorldUnreachable, run_agent
+    from cic_swarm.agent.main import RECONNECTS, AgentConfig, SessionBroken, run_agent
     from cic_swarm.transport.zenoh_bus import ZenohBus
 
     def go() -> int:
@@ -757,7 +757,7 @@ def agent(
                 with ZenohBus(conf) as bus:
                     ticks = run_agent(cfg, bus)
                 break
-            except WorldUnreachable as e:  # a session Zenoh will not mend: a fresh one, and join again
+            except SessionBroken as e:  # a session Zenoh will not mend: a fresh one, and join again
                 if attempt > RECONNECTS:
                     raise RunError(f"{e}, after {RECONNECTS} fresh sessions") from None
                 err_console.print(f"{e}: opening a fresh session to join again ({attempt}/{RECONNECTS})")

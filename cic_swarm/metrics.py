@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from cic_swarm.core.estimator import stack
 from cic_swarm.core.models import Array
@@ -268,7 +269,9 @@ class EstimationRecorder:
         M2 = 2 * self.scenario.M
         e = xi_hat - stack(x, u)
         e2 = e * e
-        rows = slice(None) if herders is None else herders
+        rows: slice | npt.NDArray[np.intp] = (
+            slice(None) if herders is None else np.asarray(herders, dtype=np.intp)
+        )
         self.rmse_x[r, rows] = np.sqrt(e2[:, :M2].sum(axis=1) / self.scenario.M)
         self.rmse_u[r, rows] = np.sqrt(e2[:, M2:].sum(axis=1) / self.scenario.N)
         if nees is not None:

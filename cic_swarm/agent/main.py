@@ -66,7 +66,8 @@ class AgentConfig:
     herder: int
     join_timeout_s: float = 60.0  # scenario fetch, start and roster
     tick_timeout_s: float = 10.0  # no tick (nor news of the world's token) this long → the world is gone
-    # running: the world's token gone this long (realtime: or no tick) → WorldUnreachable (a fresh session)
+    # running: the world's token gone this long (realtime: or no tick), or a live neighbour unheard this long
+    # (and DEAF_ROUNDS rounds) → SessionBroken: a fresh session
     reconnect_after_s: float = 5.0
     linger_s: float = 5.0  # after the last tick, wait this long for the world's stop
     timing: Timing = field(default_factory=Timing)
@@ -81,12 +82,27 @@ RECONNECTS = 3
 """How many fresh sessions a herder process opens after :class:`WorldUnreachable` before it gives up."""
 
 
-class WorldUnreachable(RunError):
+class SessionBroken(RunError):
+    """A running herder's session looks like one Zenoh will not mend: the process entry (`cic-swarm agent`)
+    opens a fresh session and joins again — as a restarted herder does."""
+
+
+class WorldUnreachable(SessionBroken):
     """A running herder has not seen the world's token for :attr:`AgentConfig.reconnect_after_s` — or, in
-    realtime, where ticks come every dt, no tick for that long: its session may be one Zenoh will not mend (a
-    thawed process's, seen about once in ten realtime freezes: it heard nothing of the world again, with or
-    without its token going). The process entry opens a fresh session and joins again — as a restarted herder
-    does (`cic-swarm agent`)."""
+    realtime, where ticks come every dt, no tick for that long (a thawed process's session, seen about once in
+    ten realtime freezes: it heard nothing of the world again, with or without its token going)."""
+
+
+class PeersUnheard(SessionBroken):
+    """A running herder has heard no pair of a neighbour the world lists as live for :data:`DEAF_ROUNDS`
+    rounds in a row and :attr:`AgentConfig.reconnect_after_s` (a pair that came late, or that the simulated
+    network lost, counts as heard): its session no longer gets that herder's samples, though the world does
+    (seen after a link cut between two hosts: a herder's session heard two far herders no more, while theirs
+    heard it)."""
+
+
+DEAF_ROUNDS = 3
+"""See :class:`PeersUnheard`."""
 
 
 @dataclass
@@ -160,6 +176,10 @@ class Agent:
         self._last_tick = self.clock.now()
         self._world_gone_at: float | None = None  # running: when the world's token went (None: it is there)
         self._active = self.clock.now()  # when this process last handled anything (see _woke)
+        self._heard: dict[int, float] = {}  # herder → when a pair of its last came (see PeersUnheard)
+        self._unheard: dict[int, tuple[float, int]] = {}  # herder → (since when, rounds) without its pair
+        self._last_close = self.clock.now()  # when the last round was fused
+        self._deaf: list[int] = []  # the neighbours the last round found unheard too long
         endpoint.add_check(AgentGuard(self))  # ticks, stops, pairs the world or a neighbour cannot have sent
 
     # -- the reactor ------------------------------------------------------------------------------------
@@ -182,11 +202,9 @@ class Agent:
             if msg.herder == self.i:
                 self.meas[msg.k] = msg
         elif isinstance(msg, Info):
-            self.pairs.setdefault(msg.round, {})[msg.herder] = (
-                msg.pair,
-                np.asarray(msg.position),
-                self.clock.now(),
-            )
+            now = self.clock.now()
+            self.pairs.setdefault(msg.round, {})[msg.herder] = (msg.pair, np.asarray(msg.position), now)
+            self._heard[msg.herder] = now
         elif isinstance(msg, Roster):
             self.world_live = set(msg.live)
         elif isinstance(msg, Start):
@@ -201,6 +219,7 @@ class Agent:
         msg = lost.msg
         if isinstance(msg, Info):
             self.lost_pairs.setdefault(msg.round, set()).add(msg.herder)
+            self._heard[msg.herder] = self.clock.now()  # (it reached this session: the link works)
         elif isinstance(msg, Measurement) and msg.herder == self.i:
             self.meas.setdefault(msg.k, None)
         self._pump_round()
@@ -220,6 +239,7 @@ class Agent:
         if now - self._active > PAUSE_S and self.state == "running":
             log.warning("herder %d: did not run for %.1f s", self.i, now - self._active)
             self._last_tick = max(self._last_tick, now)
+            self._unheard.clear()  # (nor what it did not hear from its neighbours)
         self._active = now
 
     def on_time(self, now: float) -> None:
@@ -374,6 +394,11 @@ class Agent:
         if p.own is None:
             self._send_own_pair(p)
         self.policy.on_round_ready(self, p.tick)
+        if self._deaf:  # (after the round's commands are out)
+            raise PeersUnheard(
+                f"herder {self.i}: no pair of herders {self._deaf} for {DEAF_ROUNDS}+ rounds and "
+                f"{self.cfg.reconnect_after_s:g}+ s, though the world lists them live"
+            )
         self._maybe_linger()
 
     def _send_own_pair(self, p: PendingRound) -> None:
@@ -423,6 +448,7 @@ class Agent:
         lost = self.lost_pairs.pop(p.r, set())
         self._forget_before(p.r, p.tick.k)
         lacking = sorted(self._wanted() - set(got))
+        self._count_unheard(set(got))
         if lacking:
             self.missed_rounds += 1
             if set(lacking) - lost:  # not only pairs the simulated network lost (those are counted there)
@@ -441,6 +467,27 @@ class Agent:
         age = max(max((v[2] - p.t_sent) * 1e3 for v in got.values()), 0.0)
         assert self.core.est is not None
         return p.r, float(nees(self.core.est, stack(p.tick.x, p.tick.u))), float(age)
+
+    def _count_unheard(self, got: set[int]) -> None:
+        """At a round's fusion: the rounds each wanted neighbour has gone unheard — no pair of its in the round
+        nor since the last round was fused (a late one counts) — and those gone unheard too long
+        (:class:`PeersUnheard`)."""
+        now, last = self.clock.now(), self._last_close
+        self._last_close = now
+        wanted = self._wanted()
+        for j in [j for j in self._unheard if j not in wanted]:
+            del self._unheard[j]
+        for j in wanted:
+            if j in got or self._heard.get(j, -np.inf) >= last:
+                self._unheard.pop(j, None)
+            else:
+                since, n = self._unheard.get(j, (last, 0))
+                self._unheard[j] = (since, n + 1)
+        self._deaf = sorted(
+            j
+            for j, (since, n) in self._unheard.items()
+            if n >= DEAF_ROUNDS and now - since >= self.cfg.reconnect_after_s
+        )
 
     def command_stretch(self, tick: Tick, *, fused: tuple[float | None, float] | None = None) -> None:
         """Command (and predict) from tick k to the next round tick and publish it as one plan; publish the
@@ -624,10 +671,13 @@ def run_agent(config: AgentConfig, bus: Bus, clock: Clock | None = None) -> int:
 
 
 __all__ = [
+    "DEAF_ROUNDS",
     "RECONNECTS",
     "Agent",
     "AgentConfig",
+    "PeersUnheard",
     "PendingRound",
+    "SessionBroken",
     "TeamCommand",
     "WorldUnreachable",
     "horizon",

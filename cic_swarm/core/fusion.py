@@ -221,8 +221,9 @@ def _project_simplex(x: Array) -> Array:
     css = [c - 1.0 for c in itertools.accumulate(u)]
     rho = max(j for j in range(len(u)) if u[j] - css[j] / (j + 1) > 0)
     theta = css[rho] / (rho + 1)
-    out = np.array([max(v - theta, 0.0) for v in x.tolist()])
-    return out / float(np.sum(out))
+    out: Array = np.array([max(v - theta, 0.0) for v in x.tolist()])
+    out /= float(np.sum(out))
+    return out
 
 
 # --------------------------------------------------------------------------------------------------------

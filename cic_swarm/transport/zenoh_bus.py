@@ -289,6 +289,9 @@ def _matching(publisher: zenoh.Publisher) -> bool:
     return bool(getattr(status, "matching", status is True))
 
 
+_init_zenoh_log: Callable[[], object] = zenoh.try_init_log_from_env  # (untyped in zenoh's stubs)
+
+
 class ZenohBus:
     """A :class:`~cic_swarm.transport.bus.Bus` over one Zenoh session.
 
@@ -312,6 +315,7 @@ class ZenohBus:
         self._handles: list[Subscription[Any] | Batches | Token | Queryable] = []
         self.callback_errors = 0
         """Exceptions caught inside Zenoh callbacks (should stay 0)."""
+        _init_zenoh_log()  # Zenoh's own log, on stderr, only where RUST_LOG asks for it
         try:
             self._session = zenoh.open(self._config.to_zenoh())
         except zenoh.ZError as exc:

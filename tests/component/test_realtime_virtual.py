@@ -248,3 +248,50 @@ def test_a_herder_that_did_not_run_counts_the_world_s_silence_from_when_it_runs_
     herder.on_time(swarm.clock.now())  # no WorldUnreachable: it just woke
     due = herder.deadline()
     assert due is not None and due > 7.0
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_herder_deaf_to_a_live_neighbour_asks_for_a_fresh_session(mode: str) -> None:
+    """Seen after a link cut between two hosts: herder 1's session no longer got herder 3's pairs, while the
+    world still got 3's commands (so it stays on the roster) — lockstep waited 2 s every round for it, for
+    good. From step 100 (t = 1 s) every pair of herder 3 to herder 1 is lost here: after DEAF_ROUNDS rounds
+    and the 5 s bound without any, PeersUnheard (on which `cic-swarm agent` opens a fresh session and joins
+    again)."""
+    from cic_swarm.agent.main import DEAF_ROUNDS, PeersUnheard
+
+    first_drop: list[float] = []
+
+    def deaf(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
+        cut = (
+            isinstance(payload, Info) and sender == "herder-3" and receiver == "herder-1" and payload.k >= 100
+        )
+        if cut and not first_drop:
+            first_drop.append(now)
+        return None if cut else LATENCY_S
+
+    sc = loads_scenario(short("paper-cic-5x5-inverse", 30.0), "paper-cic-5x5-inverse")
+    swarm = build_swarm(sc, mode=mode, delay=deaf)
+    with pytest.raises(PeersUnheard, match=r"herders \[3\]") as got:
+        swarm.runner.run(until_s=60.0)
+    assert "though the world lists them live" in str(got.value)
+    # lockstep: each deaf round waits 2 s, so the round count binds; realtime (0.1 s rounds): the 5 s bound
+    after = swarm.clock.now() - first_drop[0]
+    assert 5.0 <= after <= 5.0 + 2.0 * (DEAF_ROUNDS + 1), after
+    assert all(a.processed > 0 for a in swarm.agents)
+
+
+def test_pairs_that_come_late_every_round_are_heard_no_fresh_session() -> None:
+    """A slow link is not a deaf one: from step 50 on, herder 3's pairs reach herder 1 after its round is
+    fused (2.5 s: longer than lockstep's 2 s wait) — they are heard, so the run goes on to its end."""
+    scn = short("paper-cic-5x5-inverse", 1.5)
+
+    def slow(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
+        late = (
+            isinstance(payload, Info) and sender == "herder-3" and receiver == "herder-1" and payload.k >= 50
+        )
+        return 2.5 if late else LATENCY_S
+
+    swarm = build_swarm(loads_scenario(scn, "paper-cic-5x5-inverse"), mode="lockstep", delay=slow)
+    summary = swarm.run()
+    assert summary["complete"]
+    assert swarm.agents[1].missed_rounds == 11  # rounds 5 … 15 (the last at step 150): none with 3's pair

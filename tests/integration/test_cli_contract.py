@@ -206,8 +206,9 @@ def test_a_run_within_its_tolerance_that_misses_another_bar_is_not_a_success(tmp
 
 
 def test_an_agent_that_loses_the_world_opens_a_fresh_session_and_joins_again(monkeypatch: Any) -> None:
-    """`cic-swarm agent`: WorldUnreachable (the world's token gone 5 s while running) → a fresh session and a
-    join like a restart's, at most RECONNECTS times; then a one-line error."""
+    """`cic-swarm agent`: a broken session (WorldUnreachable: the world's token gone 5 s while running;
+    PeersUnheard: a live neighbour unheard) → a fresh session and a join like a restart's, at most RECONNECTS
+    times; then a one-line error."""
     import cic_swarm.agent.main as agent_main
     import cic_swarm.transport.zenoh_bus as zenoh_bus
 
@@ -223,12 +224,14 @@ def test_an_agent_that_loses_the_world_opens_a_fresh_session_and_joins_again(mon
         def __exit__(self, *exc: object) -> None:
             pass
 
-    outcomes: list[int | None] = [None, None, 7]  # unreachable twice, then a whole run
+    outcomes: list[int | None] = [None, None, 7]  # a broken session twice (each kind once), then a whole run
 
     def fake_run_agent(cfg: object, bus: object) -> int:
         got = outcomes.pop(0) if outcomes else None
         if got is None:
-            raise agent_main.WorldUnreachable("herder 0: the world's token has been gone for 5 s")
+            if len(opened) % 2:
+                raise agent_main.WorldUnreachable("herder 0: the world's token has been gone for 5 s")
+            raise agent_main.PeersUnheard("herder 0: no pair of herders [3] for 3+ rounds and 5+ s")
         return got
 
     monkeypatch.setattr(zenoh_bus, "ZenohBus", FakeBus)

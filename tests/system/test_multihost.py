@@ -211,19 +211,24 @@ def test_a_3_s_link_cut_between_the_hosts_heals_without_a_restart(
             "the world to lose a herder across the cut",
         )
         _ip("-n", ns_a, "link", "set", dev_a, "up")
-        code = world.wait(240)
-        assert code in (0, 1), (logs / "world.log").read_text()
-        assert all(h.poll() in (None, 0) for h in herders), [h.poll() for h in herders]  # no herder died
+        try:
+            code = world.wait(240)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the run did not end within 240 s of the heal\n{_tails(logs)}")
+        assert code in (0, 1), _tails(logs)
+        assert all(h.poll() in (None, 0) for h in herders), ([h.poll() for h in herders], _tails(logs))
     finally:
         _stop(procs)
     s = load_summary(out)
     assert s["complete"] and "success" in s
     lost = [(e["herder"], e["t"]) for e in s["events"] if e["event"] == "herder_lost"]
     back = [(e["herder"], e["t"]) for e in s["events"] if e["event"] == "herder_rejoined"]
-    assert lost, "the cut should have cost the world some herders"
-    assert {h for h, _ in lost} <= {2, 3, 4}
-    for h, t in lost:  # every herder lost is back later, without a restart
-        assert any(hb == h and tb >= t for hb, tb in back), (lost, back)
+    assert {h for h, _ in lost} & {2, 3, 4}, "the cut should have cost the world a far herder"
+    for h, t in lost:  # every herder lost is back later, by the same process (a near one may have had to
+        # open a fresh session: its own, deaf to far herders after the heal — PeersUnheard)
+        assert any(hb == h and tb >= t for hb, tb in back), (lost, back, _tails(logs))
+        if h in (0, 1):
+            assert "opening a fresh session" in (logs / f"herder-{h}.log").read_text(errors="replace")
     assert all(np.isfinite(v) for v in s["final_error_m"])
 
 
@@ -249,6 +254,15 @@ def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait(5)
+
+
+def _tails(logs: Path, lines: int = 12) -> str:
+    """The last lines of every process's log, for a failure's message."""
+    parts = []
+    for f in sorted(logs.glob("*.log")):
+        tail = f.read_text(errors="replace").splitlines()[-lines:]
+        parts.append(f"--- {f.name}\n" + "\n".join(tail))
+    return "\n".join(parts)
 
 
 def _links(ns: str) -> list[str]:

@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import logging
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -180,7 +182,19 @@ class Agent:
         self._unheard: dict[int, tuple[float, int]] = {}  # herder → (since when, rounds) without its pair
         self._last_close = self.clock.now()  # when the last round was fused
         self._deaf: list[int] = []  # the neighbours the last round found unheard too long
+        self._reactions = self._reaction_table()
         endpoint.add_check(AgentGuard(self))  # ticks, stops, pairs the world or a neighbour cannot have sent
+
+    def _reaction_table(self) -> dict[type, Callable[[Any], None]]:
+        """A message's reaction, by its type."""
+        return {
+            Tick: self._on_tick,
+            Measurement: self._on_measurement,
+            Info: self._on_info,
+            Roster: self._on_roster,
+            Start: self._on_start,
+            Stop: self._on_stop,
+        }
 
     # -- the reactor ------------------------------------------------------------------------------------
     @property
@@ -189,30 +203,32 @@ class Agent:
 
     def handle(self, event: Event) -> None:
         self._woke(self.clock.now())
-        if isinstance(event, LivelinessEvent):
+        if type(event) is tuple:
+            react = self._reactions.get(type(event[1]))
+            if react is not None:
+                react(event[1])
+        elif isinstance(event, LivelinessEvent):
             self._on_alive(event)
             return
-        if isinstance(event, Lost):
+        elif isinstance(event, Lost):
             self._on_lost(event)
             return
-        _key, msg = event
-        if isinstance(msg, Tick):
-            self._on_tick(msg)
-        elif isinstance(msg, Measurement):
-            if msg.herder == self.i:
-                self.meas[msg.k] = msg
-        elif isinstance(msg, Info):
-            now = self.clock.now()
-            self.pairs.setdefault(msg.round, {})[msg.herder] = (msg.pair, np.asarray(msg.position), now)
-            self._heard[msg.herder] = now
-        elif isinstance(msg, Roster):
-            self.world_live = set(msg.live)
-        elif isinstance(msg, Start):
-            self._on_start(msg)
-        elif isinstance(msg, Stop):
-            self.state = "done"
-            return
-        self._pump_round()
+        self._pump_round()  # (a no-op but while a round is open)
+
+    def _on_measurement(self, msg: Measurement) -> None:
+        if msg.herder == self.i:
+            self.meas[msg.k] = msg
+
+    def _on_info(self, msg: Info) -> None:
+        now = self.clock.now()
+        self.pairs.setdefault(msg.round, {})[msg.herder] = (msg.pair, np.asarray(msg.position), now)
+        self._heard[msg.herder] = now
+
+    def _on_roster(self, msg: Roster) -> None:
+        self.world_live = set(msg.live)
+
+    def _on_stop(self, msg: Stop) -> None:
+        self.state = "done"
 
     def _on_lost(self, lost: Lost) -> None:
         """A message the (simulated) network lost: the round stops waiting for it."""

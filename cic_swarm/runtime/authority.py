@@ -80,7 +80,14 @@ FAMILY_TYPES: Final[Mapping[Family, type[Message]]] = {
 def check_key(family: tuple[Family, int | None] | None, key: str, msg: Message) -> DecodeError | None:
     """The authority rules (module docstring) for ``msg`` received on ``key`` of ``family``
     (:meth:`~cic_swarm.transport.keys.Keys.family`); ``None`` if it passes."""
-    if run_of(key) != msg.run:
+    return check_known_key(family, run_of(key), key, msg)
+
+
+def check_known_key(
+    family: tuple[Family, int | None] | None, key_run: str | None, key: str, msg: Message
+) -> DecodeError | None:
+    """:func:`check_key` with the key's family and run (:func:`~cic_swarm.transport.keys.run_of`) known."""
+    if key_run != msg.run:
         return DecodeError(f"a {msg.TYPE!r} of run {msg.run!r} on the key {key}", reason="run")
     if family is None:
         return None  # not a data key of the run (the endpoint's subscription decides)

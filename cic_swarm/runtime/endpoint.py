@@ -33,7 +33,7 @@ from typing import Any, Self, TypeAlias
 
 from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
-from cic_swarm.runtime.authority import Plausibility, check_key
+from cic_swarm.runtime.authority import Plausibility, check_known_key
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
@@ -44,7 +44,7 @@ from cic_swarm.transport.bus import (
     Subscription,
     key_intersects,
 )
-from cic_swarm.transport.keys import Family, Keys
+from cic_swarm.transport.keys import Family, Keys, run_of
 from cic_swarm.transport.messages import Command, Info, Limits, Measurement, Message, decode
 
 __all__ = ["Endpoint", "Event", "Lost"]
@@ -67,6 +67,7 @@ class Lost:
 Event: TypeAlias = "tuple[str, Message] | LivelinessEvent | Lost"
 """What a process receives: a validated message with the key it came on, a liveliness change, or a notice of
 a message the fault layer lost."""
+_KeyInfo: TypeAlias = "tuple[tuple[Family, int | None] | None, str | None]"
 
 _FAMILY: dict[type[Message], str] = {Info: "info", Command: "cmd", Measurement: "meas"}
 
@@ -104,7 +105,7 @@ class Endpoint:
         self._routes: dict[Channel[Any], _Route] = {}
         self._subs: list[Subscription[Any]] = []
         self._ignored: set[str] = set()
-        self._key_families: dict[str, tuple[Family, int | None] | None] = {}
+        self._key_info: dict[str, _KeyInfo] = {}  # key → its family and run (remembered: a few keys, often)
         self._checks: list[Plausibility] = []
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
@@ -218,7 +219,10 @@ class Endpoint:
             self._tap_received(key, payload, msg)
         else:  # an in-process run hands message objects over, already valid
             msg = payload
-        error = check_key(self._family(key), key, msg)
+        info = self._key_info.get(key)
+        if info is None:
+            info = self._learn_key(key)
+        error = check_known_key(info[0], info[1], key, msg)
         if error is None and not isinstance(msg, route.expect):
             names = ", ".join(t.TYPE for t in route.expect)
             error = DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
@@ -270,15 +274,12 @@ class Endpoint:
         counted by its reason like any other)."""
         self._checks.append(check)
 
-    def _family(self, key: str) -> tuple[Family, int | None] | None:
-        """The key family of ``key`` and its herder id (remembered per key)."""
-        try:
-            return self._key_families[key]
-        except KeyError:
-            family = self.keys.family(key)
-            if len(self._key_families) < 4096:
-                self._key_families[key] = family
-            return family
+    def _learn_key(self, key: str) -> _KeyInfo:
+        """The key family of ``key`` with its herder id, and the key's run (remembered per key)."""
+        info = (self.keys.family(key), run_of(key))
+        if len(self._key_info) < 4096:
+            self._key_info[key] = info
+        return info
 
     def reject(self, key: str, exc: DecodeError) -> None:
         """Count (and log once per key) a message rejected after the endpoint delivered it."""

@@ -138,6 +138,9 @@ class World:
         self.plant = Plant(scenario)
         self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
+        self._reactions: dict[type, Callable[[Any], None]] = dict.fromkeys(  # a message's reaction, by type
+            (Command, HerderStatus, Info), self._on_herder_message
+        ) | {Start: self._on_start, Stop: self._on_stop}
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
         self.rec = Recorder(scenario)
         self.erec = EstimationRecorder(scenario, self.plant.round_every) if scenario.estimation else None
@@ -199,19 +202,10 @@ class World:
         elif isinstance(event, Lost):
             self._on_lost(event)
         else:
-            _key, msg = event
-            if isinstance(msg, Command | HerderStatus | Info):
-                self._heard.add(msg.herder)
-            if isinstance(msg, Command):
-                self._on_command(msg)
-            elif isinstance(msg, HerderStatus):
-                self._on_status(msg)
-            elif isinstance(msg, Info):
-                self._on_info(msg)
-            elif isinstance(msg, Start):
-                self._on_start(msg)
-            elif isinstance(msg, Stop):
-                self._on_stop(msg)
+            msg = event[1]
+            react = self._reactions.get(type(msg))
+            if react is not None:
+                react(msg)
         if self.policy is not None and not self.done:
             self.policy.on_input(self)
 
@@ -303,6 +297,15 @@ class World:
             if self.policy
             else f"world: stopped before the start ({stop.reason})"
         )
+
+    def _on_herder_message(self, msg: Command | HerderStatus | Info) -> None:
+        self._heard.add(msg.herder)
+        if isinstance(msg, Command):
+            self._on_command(msg)
+        elif isinstance(msg, HerderStatus):
+            self._on_status(msg)
+        else:
+            self._on_info(msg)
 
     def _on_command(self, c: Command) -> None:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the
@@ -459,6 +462,13 @@ class World:
 
     def complete(self, k: int) -> bool:
         """Whether :meth:`waiting_for` is empty, without building the set (it runs for every event)."""
+        if not self.awaited and not self.is_round(k) and k < self.K:  # the common case, in one loop
+            plans = self.plans
+            for i in self.live:
+                plan = plans.get(i)
+                if plan is None or k not in plan:
+                    return False
+            return True
         statuses = self._statuses_due(k)
         if self.awaited:
             return not any(self._lacks(i, k, statuses) for i in self.live | self.awaited)

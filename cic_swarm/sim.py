@@ -193,7 +193,8 @@ def run_sim(
     tap = attach_sim_recorder(swarm.network, swarm.clock, SIM_RUN, record) if record else None
     upto: int | None = None
     try:
-        summary = swarm.run()
+        with swarm.runner.interrupt_on_sigint():
+            summary = swarm.run()
     except KeyboardInterrupt:
         partial = swarm.world.write_partial()
         if tap is not None:

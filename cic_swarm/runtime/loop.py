@@ -16,9 +16,12 @@ never waits itself. Two drivers run the same processes:
 from __future__ import annotations
 
 import collections
+import contextlib
 import heapq
 import itertools
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeAlias
 
@@ -106,6 +109,9 @@ class VirtualRun:
         self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
         self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
         self._frozen: set[int] = set()  # id() of processes that handle nothing until thawed
+        self.interrupted = False
+        """Set (by :meth:`interrupt_on_sigint`'s handler): the run raises ``KeyboardInterrupt`` before its next
+        event."""
         network.deliver = self._deliver
 
     def add(self, process: Process, endpoint: Endpoint) -> None:
@@ -138,6 +144,8 @@ class VirtualRun:
         ready, targets = self._ready, self._targets
         progressed = bool(ready)
         while ready:
+            if self.interrupted:
+                raise KeyboardInterrupt
             sink, item = ready.popleft()
             target = targets.get(sink.inbox) if isinstance(sink, Channel) else None
             if target is None or not isinstance(sink, Channel):
@@ -174,6 +182,31 @@ class VirtualRun:
                 progressed = True
         return progressed
 
+    @contextlib.contextmanager
+    def interrupt_on_sigint(self) -> Iterator[None]:
+        """While in this block, Ctrl-C (SIGINT) stops the run between two events — ``KeyboardInterrupt`` from
+        :meth:`run`, with every process in a consistent state — instead of wherever the signal lands (inside
+        a compiled kernel's call back into Python it reached numba as a ``SystemError``). A second Ctrl-C
+        interrupts at once. Outside the main thread, or where SIGINT has another handler (or is ignored, as
+        in a job started with ``&`` by a non-interactive shell), nothing changes."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = signal.getsignal(signal.SIGINT)
+        if previous is not signal.default_int_handler:
+            yield
+            return
+
+        def on_sigint(signum: int, frame: object) -> None:
+            self.interrupted = True
+            signal.signal(signal.SIGINT, previous)
+
+        signal.signal(signal.SIGINT, on_sigint)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
     def run(self, until_s: float | None = None) -> None:
         """Run until every process is done (or virtual time reaches ``until_s``).
 
@@ -183,6 +216,8 @@ class VirtualRun:
             If no process is done and none has anything left to do (a protocol deadlock).
         """
         while not all(p.done for p, _ in self._procs):
+            if self.interrupted:
+                raise KeyboardInterrupt
             if self._step_ready():
                 continue
             times = [

@@ -84,3 +84,33 @@ def test_a_stop_mid_run_leaves_the_partial_summary(tmp_path: Path) -> None:
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["complete"] is False and 1.0 <= s["sim_time_s"] < 1.2
     assert [e["reason"] for e in s["events"] if e["event"] == "stopped"] == ["operator: enough"]
+
+
+def test_a_real_ctrl_c_stops_the_run_between_two_events_and_the_handler_is_put_back() -> None:
+    """SIGINT during `sim` sets a flag; the virtual run raises KeyboardInterrupt before its next event, not
+    wherever the signal lands (inside a compiled kernel's call back into Python it surfaced as a SystemError).
+    Here the signal comes from inside the run's progress callback, which goes on to its end untouched; the run
+    stops right after it; SIGINT's handler is Python's default again after."""
+    import os
+    import signal
+
+    sc = load_scenario("paper-cic-5x5-inverse", overrides=SETS)
+    after_the_signal: list[int] = []
+
+    def ctrl_c_at(k: int, K: int) -> None:
+        if k >= 200 and not after_the_signal:
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # (a signal is handled between bytecodes: this loop gives it time)
+                pass
+            after_the_signal.append(k)  # reached: the handler did not raise here
+
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)  # (a suite run with & ignores it)
+    try:
+        with pytest.raises(RunInterrupted) as ei:
+            run_sim(sc, progress=ctrl_c_at)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, inherited)
+    r = ei.value.result
+    assert after_the_signal and r is not None and r.upto is not None
+    assert after_the_signal[0] <= r.upto <= after_the_signal[0] + 10  # within the step (10 ms) it came in

@@ -39,10 +39,20 @@ def test_up_set_reaches_world_and_agents_and_verbose_reaches_their_logs(tmp_path
 
 
 def _interrupt_when(args: list[str], log_line: str, tmp_path: Path) -> tuple[int, str]:
-    """Start ``cic-swarm -v ARGS``, SIGINT it once its stderr (or the world's log) shows ``log_line``."""
+    """Start ``cic-swarm -v ARGS``, SIGINT it once its stderr (or the world's log) shows ``log_line``.
+
+    The child gets SIGINT's default disposition whatever this process inherited: a suite started with ``&``
+    by a non-interactive shell ignores SIGINT, and so would the child (`sim` then ran to its end, 15 s after
+    the signal — seen in a clean-clone CI run started that way)."""
     err = tmp_path / "stderr.txt"
     with err.open("w") as fh:
-        proc = subprocess.Popen([*CLI, "-v", *args], stdout=subprocess.DEVNULL, stderr=fh, text=True)
+        proc = subprocess.Popen(
+            [*CLI, "-v", *args],
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+            text=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
     try:
         world_log = tmp_path / "out" / "logs" / "world.log"
         wait_for(

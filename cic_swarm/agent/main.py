@@ -96,11 +96,14 @@ class WorldUnreachable(SessionBroken):
 
 
 class PeersUnheard(SessionBroken):
-    """A running herder has heard no pair of a neighbour the world lists as live for :data:`DEAF_ROUNDS`
-    rounds in a row and :attr:`AgentConfig.reconnect_after_s` (a pair that came late, or that the simulated
-    network lost, counts as heard): its session no longer gets that herder's samples, though the world does
-    (seen after a link cut between two hosts: a herder's session heard two far herders no more, while theirs
-    heard it)."""
+    """A running lockstep herder has heard no pair of a neighbour the world lists as live for
+    :data:`DEAF_ROUNDS` rounds in a row and :attr:`AgentConfig.reconnect_after_s` (a pair that came late, or
+    that the simulated network lost, counts as heard): its session no longer gets that herder's samples,
+    though the world does (seen after a link cut between two hosts: a herder's session heard two far herders
+    no more, while theirs heard it — and waited 2 s for them in every round). Lockstep only: there the world
+    drops a herder silent for its 3 s command wait, so a listed neighbour is one the world hears; a realtime
+    world keeps a frozen herder listed until its token's lease runs out (which a Zenoh configuration may make
+    long), and a deaf link costs a realtime round only those pairs, never time."""
 
 
 DEAF_ROUNDS = 3
@@ -178,7 +181,7 @@ class Agent:
         self._last_tick = self.clock.now()
         self._world_gone_at: float | None = None  # running: when the world's token went (None: it is there)
         self._active = self.clock.now()  # when this process last handled anything (see _woke)
-        self._heard: dict[int, float] = {}  # herder → when a pair of its last came (see PeersUnheard)
+        self._heard: set[int] = set()  # herders a pair of whose came since the last fusion (PeersUnheard)
         self._unheard: dict[int, tuple[float, int]] = {}  # herder → (since when, rounds) without its pair
         self._last_close = self.clock.now()  # when the last round was fused
         self._deaf: list[int] = []  # the neighbours the last round found unheard too long
@@ -222,7 +225,7 @@ class Agent:
     def _on_info(self, msg: Info) -> None:
         now = self.clock.now()
         self.pairs.setdefault(msg.round, {})[msg.herder] = (msg.pair, np.asarray(msg.position), now)
-        self._heard[msg.herder] = now
+        self._heard.add(msg.herder)
 
     def _on_roster(self, msg: Roster) -> None:
         self.world_live = set(msg.live)
@@ -235,7 +238,7 @@ class Agent:
         msg = lost.msg
         if isinstance(msg, Info):
             self.lost_pairs.setdefault(msg.round, set()).add(msg.herder)
-            self._heard[msg.herder] = self.clock.now()  # (it reached this session: the link works)
+            self._heard.add(msg.herder)  # (it reached this session: the link works)
         elif isinstance(msg, Measurement) and msg.herder == self.i:
             self.meas.setdefault(msg.k, None)
         self._pump_round()
@@ -489,12 +492,15 @@ class Agent:
         nor since the last round was fused (a late one counts) — and those gone unheard too long
         (:class:`PeersUnheard`)."""
         now, last = self.clock.now(), self._last_close
+        heard, self._heard = self._heard | got, set()
         self._last_close = now
+        if self.policy is None or self.policy.periodic:  # realtime: see PeersUnheard
+            return
         wanted = self._wanted()
         for j in [j for j in self._unheard if j not in wanted]:
             del self._unheard[j]
         for j in wanted:
-            if j in got or self._heard.get(j, -np.inf) >= last:
+            if j in heard:
                 self._unheard.pop(j, None)
             else:
                 since, n = self._unheard.get(j, (last, 0))

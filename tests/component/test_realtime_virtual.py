@@ -250,17 +250,7 @@ def test_a_herder_that_did_not_run_counts_the_world_s_silence_from_when_it_runs_
     assert due is not None and due > 7.0
 
 
-@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-def test_a_herder_deaf_to_a_live_neighbour_asks_for_a_fresh_session(mode: str) -> None:
-    """Seen after a link cut between two hosts: herder 1's session no longer got herder 3's pairs, while the
-    world still got 3's commands (so it stays on the roster) — lockstep waited 2 s every round for it, for
-    good. From step 100 (t = 1 s) every pair of herder 3 to herder 1 is lost here: after DEAF_ROUNDS rounds
-    and the 5 s bound without any, PeersUnheard (on which `cic-swarm agent` opens a fresh session and joins
-    again)."""
-    from cic_swarm.agent.main import DEAF_ROUNDS, PeersUnheard
-
-    first_drop: list[float] = []
-
+def _deaf_3_to_1(first_drop: list[float]) -> Any:
     def deaf(key: str, payload: object, sender: str, receiver: str, now: float) -> float | None:
         cut = (
             isinstance(payload, Info) and sender == "herder-3" and receiver == "herder-1" and payload.k >= 100
@@ -269,15 +259,39 @@ def test_a_herder_deaf_to_a_live_neighbour_asks_for_a_fresh_session(mode: str) -
             first_drop.append(now)
         return None if cut else LATENCY_S
 
+    return deaf
+
+
+def test_a_lockstep_herder_deaf_to_a_live_neighbour_asks_for_a_fresh_session() -> None:
+    """Seen after a link cut between two hosts: herder 1's session no longer got herder 3's pairs, while the
+    world still got 3's commands (so it stays on the roster) — lockstep waited 2 s every round for it, for
+    good. From step 100 (t = 1 s) every pair of herder 3 to herder 1 is lost here: after DEAF_ROUNDS rounds
+    and the 5 s bound without any, PeersUnheard (on which `cic-swarm agent` opens a fresh session and joins
+    again)."""
+    from cic_swarm.agent.main import DEAF_ROUNDS, PeersUnheard
+
+    first_drop: list[float] = []
     sc = loads_scenario(short("paper-cic-5x5-inverse", 30.0), "paper-cic-5x5-inverse")
-    swarm = build_swarm(sc, mode=mode, delay=deaf)
+    swarm = build_swarm(sc, mode="lockstep", delay=_deaf_3_to_1(first_drop))
     with pytest.raises(PeersUnheard, match=r"herders \[3\]") as got:
         swarm.runner.run(until_s=60.0)
     assert "though the world lists them live" in str(got.value)
-    # lockstep: each deaf round waits 2 s, so the round count binds; realtime (0.1 s rounds): the 5 s bound
-    after = swarm.clock.now() - first_drop[0]
-    assert 5.0 <= after <= 5.0 + 2.0 * (DEAF_ROUNDS + 1), after
+    after = swarm.clock.now() - first_drop[0]  # each deaf round waits 2 s: the round count binds
+    assert 5.0 <= after <= 2.0 * (DEAF_ROUNDS + 1), after
     assert all(a.processed > 0 for a in swarm.agents)
+
+
+def test_a_realtime_herder_deaf_to_a_neighbour_fuses_without_it_and_carries_on() -> None:
+    """The same deaf link in realtime costs only those pairs (rounds close at their deadline): no fresh
+    session — a realtime world keeps a frozen herder on its roster for its token's lease, which a Zenoh
+    configuration may make longer than the 5 s bound, and every other herder would reopen its session."""
+    first_drop: list[float] = []
+    sc = loads_scenario(short("paper-cic-5x5-inverse", 8.0), "paper-cic-5x5-inverse")
+    swarm = build_swarm(sc, mode="realtime", delay=_deaf_3_to_1(first_drop))
+    summary = swarm.run()
+    assert summary["complete"] and first_drop
+    assert swarm.agents[1].missed_rounds >= 65  # rounds 10 … 80 went without 3's pair
+    assert max(a.missed_rounds for a in swarm.agents if a.i != 1) <= 2
 
 
 def test_pairs_that_come_late_every_round_are_heard_no_fresh_session() -> None:

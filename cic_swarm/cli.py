@@ -334,6 +334,7 @@ def sim(
 
     from cic_swarm.report import exit_code, print_verdict
     from cic_swarm.sim import RunInterrupted, run_sim
+    from cic_swarm.supervisor import LOADING_CORE
 
     def go() -> int:
         from cic_swarm.record.recorder import SimRecord
@@ -344,7 +345,7 @@ def sim(
         rec = None if record is None else SimRecord(_record_file(record), scenario_text(scenario, sets or ()))
         try:
             with _progress(quiet) as prog:
-                task = prog.add_task(f"sim {sc.name}", total=sc.steps, t="")
+                task = prog.add_task(f"sim {sc.name}", total=sc.steps, t=LOADING_CORE)
                 result = run_sim(
                     sc,
                     progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s"),

@@ -34,6 +34,9 @@ from cic_swarm.transport.messages import Start, Stop, WorldStatus, decode
 
 Progress = Callable[[float, float, str], None]
 
+LOADING_CORE = "loading the core (first run after install: compiling, ≈ 1 min)"
+"""What progress says while the core's kernels load (or, once after installing, compile)."""
+
 _log = logging.getLogger("cic_swarm.supervisor")
 
 _EXIT_POLL_S = 0.02
@@ -219,10 +222,12 @@ class Supervisor:
     def _spawn_herder(self, i: int, role: str) -> Child:
         return self._spawn(role, ["agent", *self._common_args(), "--id", str(i)])
 
-    def start_children(self) -> None:
+    def start_children(self, progress: Progress | None = None) -> None:
         c = self.cfg
         # Load the scenario's core here first: on a fresh install the compiled kernels are built once, in this
         # process, and written to numba's cache, so that the children load them instead of each compiling.
+        if progress:
+            progress(0.0, c.scenario.duration_s, LOADING_CORE)
         c.scenario.core_backend()
         # the world applies the overrides and serves the scenario it runs: the agents fetch that one
         sets = [a for o in c.overrides for a in ("--set", o)]
@@ -279,7 +284,7 @@ class Supervisor:
         self.start_router()
         with self.open_bus() as bus:
             monitors = self.start_monitors()
-            self.start_children()
+            self.start_children(progress)
             expected = {self.keys.alive_world} | {self.keys.alive_herder(i) for i in range(c.scenario.N)}
             expected |= monitors
             clock = self.clock

@@ -81,7 +81,7 @@ AWAKE_S = 1.0
 PAUSE_S = 2.5
 """... one that handled nothing for this long was not running: frozen, or starved of CPU."""
 RECONNECTS = 3
-"""How many fresh sessions a herder process opens after :class:`WorldUnreachable` before it gives up."""
+"""How many fresh sessions a herder process opens after :class:`SessionBroken` before it gives up."""
 
 
 class SessionBroken(RunError):

@@ -68,6 +68,8 @@ log = logging.getLogger("cic_swarm.world")
 TRUTH_EVERY_S = 0.1
 """How often the world publishes the truth on ``world/truth`` (simulated seconds; 10 Hz, like the rounds)."""
 
+_FROM_HERDERS: frozenset[type] = frozenset({Command, HerderStatus, Info})
+"""The messages a herder sends the world: any of them shows it is alive (see ``lose_silent``)."""
 REJOIN_WAIT_S = 30.0
 """lockstep: how long the world waits, at a scenario's restart (or the end of its freeze), for that herder's
 first command (a new process starts, imports, fetches the scenario; a thawed one catches up): so that the run
@@ -138,10 +140,8 @@ class World:
         self.plant = Plant(scenario)
         self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
-        self._reactions: dict[type, Callable[[Any], None]] = dict.fromkeys(  # a message's reaction, by type
-            (Command, HerderStatus, Info), self._on_herder_message
-        ) | {Start: self._on_start, Stop: self._on_stop}
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
+        self._reactions = self._reaction_table()
         self.rec = Recorder(scenario)
         self.erec = EstimationRecorder(scenario, self.plant.round_every) if scenario.estimation else None
         self.count = Counters()
@@ -191,6 +191,16 @@ class World:
             key=lambda c: c[0],
         )
 
+    def _reaction_table(self) -> dict[type, Callable[[Any], None]]:
+        """A message's reaction, by its type."""
+        return {
+            Command: self._on_command,
+            HerderStatus: self._on_status,
+            Info: self._on_info,
+            Start: self._on_start,
+            Stop: self._on_stop,
+        }
+
     # -- the reactor ------------------------------------------------------------------------------------
     @property
     def done(self) -> bool:
@@ -203,7 +213,10 @@ class World:
             self._on_lost(event)
         else:
             msg = event[1]
-            react = self._reactions.get(type(msg))
+            kind = type(msg)
+            if kind in _FROM_HERDERS:
+                self._heard.add(msg.herder)  # type: ignore[union-attr]
+            react = self._reactions.get(kind)
             if react is not None:
                 react(msg)
         if self.policy is not None and not self.done:
@@ -297,15 +310,6 @@ class World:
             if self.policy
             else f"world: stopped before the start ({stop.reason})"
         )
-
-    def _on_herder_message(self, msg: Command | HerderStatus | Info) -> None:
-        self._heard.add(msg.herder)
-        if isinstance(msg, Command):
-            self._on_command(msg)
-        elif isinstance(msg, HerderStatus):
-            self._on_status(msg)
-        else:
-            self._on_info(msg)
 
     def _on_command(self, c: Command) -> None:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the

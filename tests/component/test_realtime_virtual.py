@@ -63,14 +63,14 @@ class Watch:
 
         core.fuse = watched_fuse  # type: ignore[method-assign]
         world = swarm.world
-        on_command = world._on_command
+        on_command = world._reactions[Command]  # the world's reaction to a command
 
         def watched_command(c: Command) -> None:
             if c.herder == 0:
                 self.commands.append(c)
             on_command(c)
 
-        world._on_command = watched_command  # type: ignore[method-assign]
+        world._reactions[Command] = watched_command
 
 
 def run(late: bool, objects: bool = True) -> tuple[dict[str, Any], Watch, VirtualSwarm]:

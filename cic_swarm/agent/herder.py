@@ -22,7 +22,6 @@ from cic_swarm.core.estimator import (
     MeasurementModel,
     ic_jacobian_fd,
     initial_estimate,
-    make_info_pair,
     neighbours,
     stack,
 )
@@ -173,7 +172,7 @@ class HerderCore:
         own = np.flatnonzero(np.asarray(indices) == self.M + self.i)
         self._own_fix = np.asarray(z, dtype=float)[own[0]].copy() if own.size else None
         # the own estimate is finite and exactly symmetric (every step that makes it symmetrizes and checks it)
-        return make_info_pair(prior, self.meas_model.information(indices, z), validate=False)
+        return self.core.make_info_pair(prior, self.meas_model.information(indices, z), validate=False)
 
     def round_update(self, pairs: Mapping[int, InfoPair], positions: Mapping[int, Array]) -> FusionResult:
         """Fuse the priors of the neighbours within d_c (by reported positions) and apply eq. 10.

@@ -107,6 +107,12 @@ class CoreBackend(Protocol):
         """(ξ̂, P̂, fusion): :func:`cic_swarm.core.kalman.codkf_update`."""
         ...
 
+    def make_info_pair(
+        self, est: EstimateState, meas_info: tuple[Array, Array], *, validate: bool = True
+    ) -> InfoPair:
+        """(c, C, s̄, S̄) of one herder for a round: :func:`cic_swarm.core.estimator.make_info_pair`."""
+        ...
+
     def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
         """A herder's stretch of control steps in one call (IC on the estimate, then the known-input
         prediction, per step), or None: then the caller runs the steps one by one (the reference always)."""
@@ -191,6 +197,11 @@ class ReferenceCore:
         validate: bool = True,
     ) -> tuple[FloatArray, FloatArray, FusionResult]:
         return kalman.codkf_update(pairs, objective, solver, lam0, ids, validate=validate)
+
+    def make_info_pair(
+        self, est: EstimateState, meas_info: tuple[Array, Array], *, validate: bool = True
+    ) -> InfoPair:
+        return estimator.make_info_pair(est, meas_info, validate=validate)
 
     def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
         return None  # the steps one by one: the reference functions
@@ -379,9 +390,31 @@ class FastCore:
         *,
         validate: bool = True,
     ) -> tuple[FloatArray, FloatArray, FusionResult]:
+        """The trusted round (``validate=False``, the fast solver, ``trace_cov`` or ``logdet``, k ≥ 2) in one
+        compiled call (:func:`cic_swarm.core.kernels.codkf_round`, the same steps as the reference with the
+        compiled fusion); anything else, and any round that kernel hands back, by
+        :func:`cic_swarm.core.kalman.codkf_update` with the compiled fusion (its checks and errors)."""
+        args = None if validate or solver != "fast" else _round_args(pairs, objective, lam0, ids)
+        if args is not None:
+            out = _call(self._k.codkf_round, *args)
+            if out[-1] == 0:
+                return _round_result(out, args[0].shape[0], ids)
         return kalman.codkf_update(
             pairs, objective, solver, lam0, ids, validate=validate, kernels=self.newton
         )
+
+    def make_info_pair(
+        self, est: EstimateState, meas_info: tuple[Array, Array], *, validate: bool = True
+    ) -> InfoPair:
+        """The own pair of a trusted estimate (``validate=False``) with S̄ and s̄ from one compiled call
+        (:func:`cic_swarm.core.kernels.prior_information`); else, or when that finds a value not finite or P̄
+        not PD, :func:`cic_swarm.core.estimator.make_info_pair` (its checks and errors)."""
+        c, C = meas_info
+        if not validate and c.shape == est.xi.shape and C.shape == est.P.shape:
+            s, S, ok = _call(self._k.prior_information, est.xi, est.P, c)
+            if ok:
+                return InfoPair.trusted(c=c, C=C, s=s, S=S)
+        return estimator.make_info_pair(est, meas_info, validate=validate)
 
     def fusion_derivatives(
         self, S: Array, lam: Array, objective: str
@@ -457,6 +490,71 @@ class FastCore:
 
 
 _OBJECTIVE_CODES = {"trace_cov": 0, "logdet": 1, "trace_info": -1}
+
+_RoundArgs = tuple[Array, Array, Array, Array, int, Array, bool, float, int, float]
+
+
+def _round_args(
+    pairs: Sequence[InfoPair], objective: str, lam0: FloatArray | None, ids: Sequence[int] | None
+) -> _RoundArgs | None:
+    """The arguments of :func:`cic_swarm.core.kernels.codkf_round` (the priors in ascending ``ids``), or
+    None where the reference is to run (one pair, ``trace_info``, malformed ``ids``, ``lam0`` or dims)."""
+    k = len(pairs)
+    if k < 2 or objective not in ("trace_cov", "logdet"):
+        return None
+    d = pairs[0].dim
+    if any(p.dim != d for p in pairs):
+        return None
+    order = list(range(k))
+    if ids is not None:
+        if len(ids) != k or len(set(ids)) != k:
+            return None
+        order.sort(key=list(ids).__getitem__)
+    warm = lam0 is not None
+    if lam0 is None:
+        w = np.zeros(k)
+    else:
+        w = np.asarray(lam0, dtype=np.float64)
+        if w.shape != (k,) or not np.isfinite(w).all():
+            return None
+        w = w[order]
+    fused = [pairs[j] for j in order]
+    return (
+        np.array([p.S for p in fused]),
+        np.array([p.s for p in fused]),
+        np.array([p.C for p in pairs]),
+        np.array([p.c for p in pairs]),
+        _OBJECTIVE_CODES[objective],
+        w,
+        warm,
+        1e-10,
+        50,
+        fusion.TIE_RTOL,
+    )
+
+
+def _round_result(
+    out: tuple[Any, ...], k: int, ids: Sequence[int] | None
+) -> tuple[Array, Array, FusionResult]:
+    """(x̂, P̂, fusion) from :func:`cic_swarm.core.kernels.codkf_round`'s output, λ back in the pairs' order."""
+    x_hat, P_hat, lam_f, S_star, s_star, value, gap, iterations, _ = out
+    lam = lam_f
+    if ids is not None:
+        lam = np.empty(k)
+        lam[sorted(range(k), key=list(ids).__getitem__)] = lam_f
+    for arr in (lam, S_star, s_star):
+        arr.setflags(write=False)
+    res = FusionResult(
+        lam=lam,
+        S=S_star,
+        s=s_star,
+        objective=float(value),
+        gap=float(gap),
+        support=int(np.count_nonzero(lam > fusion.SUPPORT_TOL)),
+        iterations=int(iterations),
+        solver="fast",
+    )
+    return x_hat, P_hat, res
 
 
 def _call(kernel: Any, *args: Any) -> Any:

@@ -916,3 +916,180 @@ def identical_groups(S: np.ndarray, rtol: float) -> np.ndarray:
             label[j] = n
             n += 1
     return label
+
+
+@_jit
+def _cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(L, PD): the lower Cholesky factor of a symmetric A (LAPACK potrf) and whether A is positive definite
+    (a factor with a non-positive or non-finite diagonal counts as not)."""
+    try:
+        L = np.linalg.cholesky(A)
+    except Exception:  # not positive definite
+        return A, False
+    for a in range(A.shape[0]):
+        if not (L[a, a] > 0.0 and math.isfinite(L[a, a])):
+            return L, False
+    return L, True
+
+
+@_jit
+def _lower_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """L⁻¹ b for a lower-triangular L (forward substitution)."""
+    d = L.shape[0]
+    y = np.empty(d)
+    for i in range(d):
+        t = b[i]
+        for m in range(i):
+            t -= L[i, m] * y[m]
+        y[i] = t / L[i, i]
+    return y
+
+
+@_jit
+def _lower_solve_t(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """L⁻ᵀ b for a lower-triangular L (back substitution with Lᵀ)."""
+    d = L.shape[0]
+    x = np.empty(d)
+    for i in range(d - 1, -1, -1):
+        t = b[i]
+        for m in range(i + 1, d):
+            t -= L[m, i] * x[m]
+        x[i] = t / L[i, i]
+    return x
+
+
+@_jit
+def _simplex_projection(x: np.ndarray) -> np.ndarray:
+    """:func:`cic_swarm.core.fusion._project_simplex` (sort-based Euclidean projection onto the simplex)."""
+    k = x.shape[0]
+    u = np.sort(x)[::-1]
+    css = 0.0
+    theta = 0.0
+    for j in range(k):
+        css += u[j]
+        if u[j] - (css - 1.0) / (j + 1) > 0.0:
+            theta = (css - 1.0) / (j + 1)
+    out = np.maximum(x - theta, 0.0)
+    return out / np.sum(out)  # type: ignore[no-any-return]
+
+
+@_jit
+def _round_weights(
+    S: np.ndarray, objective: int, w_start: np.ndarray, warm: bool, gap_tol: float, max_iter: int, rtol: float
+) -> tuple[np.ndarray, float, float, int, int]:
+    """(λ, f, gap, iterations, status) of :func:`cic_swarm.core.fusion._solve_fast` with the compiled Newton
+    iteration: identical priors share their group's weight; status 0 ok, else the caller runs the reference
+    (1: S(λ₀) not positive definite, 2: a singular KKT matrix, 3: S(λ) at the returned λ not PD)."""
+    k = S.shape[0]
+    label = identical_groups(S, rtol)
+    m = 0
+    for j in range(k):
+        m = max(m, label[j] + 1)
+    if m == 1:
+        lam = np.full(k, 1.0 / k)
+        iterations = 0
+    else:
+        reps = np.empty(m, dtype=np.int64)
+        count = np.zeros(m)
+        w0 = np.zeros(m)
+        for j in range(k - 1, -1, -1):  # the first member of each group is its representative
+            reps[label[j]] = j
+        for j in range(k):
+            count[label[j]] += 1.0
+            w0[label[j]] += w_start[j]
+        w0 = _simplex_projection(w0) if warm else np.full(m, 1.0 / m)
+        R = np.ascontiguousarray(S[reps])
+        w, iterations, value, gap, status = fusion_newton(R, objective, w0, gap_tol, max_iter)
+        if status != 0:
+            return w, 0.0, 0.0, 0, status
+        if m == k:
+            return w, value, gap, iterations, 0
+        lam = np.empty(k)
+        for j in range(k):
+            lam[j] = w[label[j]] / count[label[j]]
+    lam = np.maximum(lam, 0.0)
+    lam = lam / np.sum(lam)
+    value, _g, _H, gap, ok = _fusion_derivatives(S, lam, objective)
+    return lam, value, gap, iterations, 0 if ok else 3
+
+
+@_kernel(
+    _Tuple((_W1, _W2, _W1, _W2, _W1, nt.float64, nt.float64, nt.int64, nt.int64))(
+        _R3, _R2, _R3, _R2, nt.int64, _R1, nt.boolean, nt.float64, nt.int64, nt.float64
+    )
+)
+def codkf_round(
+    S: np.ndarray,
+    s: np.ndarray,
+    C: np.ndarray,
+    c: np.ndarray,
+    objective: int,
+    w_start: np.ndarray,
+    warm: bool,
+    gap_tol: float,
+    max_iter: int,
+    rtol: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, int, int]:
+    """One CO-DKF update (co-dkf.md §3 steps 3–5) in one call: what
+    :func:`cic_swarm.core.kalman.codkf_update` computes with ``validate=False`` and the compiled fusion.
+
+    S, s (k, d, d), (k, d): the priors' information in the fusion's order (ascending herder id); C, c: the
+    measurements' information (any order); w_start (k,): the warm start in the fusion's order (if ``warm``).
+
+    ``λ`` by :func:`_round_weights`; ``S* = sym(Σ λ_j S_j)``, ``s* = Σ λ_j s_j``, ``y = Σ c_j``,
+    ``Y = sym(Σ C_j)``; ``x* = S*⁻¹ s*``, ``P̂ = (S* + Y)⁻¹ = L⁻ᵀ L⁻¹``, ``x̂ = x* + P̂ (y − Y x*)``.
+
+    Returns (x̂, P̂, λ, S*, s*, f, gap, iterations, status); status 0 ok, else nothing is to be used and the
+    caller runs the reference (1–3 from the weights, 4: S* or S* + Y not positive definite, 5: x̂ not finite).
+    """
+    k, d, _ = S.shape
+    lam, value, gap, iterations, status = _round_weights(S, objective, w_start, warm, gap_tol, max_iter, rtol)
+    empty = np.zeros((0, 0))
+    if status != 0:
+        return lam, empty, lam, empty, lam, value, gap, iterations, status
+    M = np.dot(lam, S.reshape(k, d * d)).reshape(d, d)
+    S_star = 0.5 * (M + M.T)
+    s_star = np.dot(lam, s)
+    y = np.zeros(d)
+    Ysum = np.zeros((d, d))
+    for j in range(C.shape[0]):
+        y += c[j]
+        Ysum += C[j]
+    Y = 0.5 * (Ysum + Ysum.T)
+    L_star, ok_star = _cholesky(S_star)
+    L, ok = _cholesky(S_star + Y)
+    if not (ok_star and ok):
+        return lam, empty, lam, empty, lam, value, gap, iterations, 4
+    x_star = _lower_solve_t(L_star, _lower_solve(L_star, s_star))  # x* = S*⁻¹ s* = L*⁻ᵀ L*⁻¹ s*
+    X = _lower_inverse(L)
+    Pm = np.dot(X.T, X)
+    P_hat = 0.5 * (Pm + Pm.T)
+    x_hat = x_star + np.dot(P_hat, y - np.dot(Y, x_star))
+    for a in range(d):
+        if not math.isfinite(x_hat[a]):
+            return lam, empty, lam, empty, lam, value, gap, iterations, 5
+    return x_hat, P_hat, lam, S_star, s_star, value, gap, iterations, 0
+
+
+@_kernel(_Tuple((_W1, _W2, nt.boolean))(_R1, _R2, _R1))
+def prior_information(xi: np.ndarray, P: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(s̄, S̄, ok): :func:`cic_swarm.core.kalman.prior_information` with ``validate=False`` — S̄ = P̄⁻¹ =
+    sym(L⁻ᵀ L⁻¹) with P̄ = L Lᵀ, s̄ = L⁻ᵀ (L⁻¹ ξ̄); ok False (nothing to use: the caller runs the reference,
+    which raises the error that names it) when ξ̄, P̄ or the measurement's c is not finite or P̄ not PD."""
+    d = xi.shape[0]
+    S = np.zeros((d, d))
+    s = np.zeros(d)
+    for a in range(d):
+        if not (math.isfinite(xi[a]) and math.isfinite(c[a])):
+            return s, S, False
+        for b in range(d):
+            if not math.isfinite(P[a, b]):
+                return s, S, False
+    L, ok = _cholesky(P)
+    if not ok:
+        return s, S, False
+    X = _lower_inverse(L)
+    Sm = np.dot(X.T, X)
+    S = 0.5 * (Sm + Sm.T)
+    s = np.dot(X.T, np.dot(X, xi))
+    return s, S, True

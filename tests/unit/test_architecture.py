@@ -913,6 +913,9 @@ BROAD_EXCEPT_ALLOWED: dict[tuple[str, str], str] = {
         "numba's nopython mode can catch only `Exception` (np.linalg.cholesky raises LinAlgError on a matrix "
         "that is not positive definite); the kernel turns it into its not-PD flag, which the caller acts on"
     ),
+    ("cic_swarm/core/kernels.py", "_cholesky"): (
+        "as in _fused_cholesky: numba's nopython mode can catch only `Exception`; it becomes the not-PD flag"
+    ),
     ("cic_swarm/bench/fusion.py", "_cvxpy_worker"): (
         "a benchmark child reports any failure to its parent over the pipe (the parent decides); the last "
         "send may fail when the parent is gone"

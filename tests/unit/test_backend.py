@@ -10,11 +10,12 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cic_swarm.bench.fusion import random_fusion_problems
-from cic_swarm.core import fusion, kernels
+from cic_swarm.core import estimator, fusion, kalman, kernels
 from cic_swarm.core.backend import BACKENDS, FastCore, PackedHerd, ReferenceCore, core_backend
 from cic_swarm.core.control import ICGains
-from cic_swarm.core.errors import ConfigError, EstimatorError
+from cic_swarm.core.errors import ConfigError, EstimatorError, FusionError
 from cic_swarm.core.estimator import EstimateState
+from cic_swarm.core.kalman import InfoPair
 from cic_swarm.core.models import (
     SATURATION_GAIN,
     Array,
@@ -308,3 +309,94 @@ def test_a_ctrl_c_inside_a_kernel_is_the_interrupt_not_an_internal_error() -> No
         _call(interrupted, np.zeros(2))
     with pytest.raises(SystemError, match="a real one"):
         _call(broken, np.zeros(2))
+
+
+def _round_pairs(seed: int, d: int, k: int, identical: int) -> list[InfoPair]:
+    """k trusted pairs: priors of a random fusion problem (the first ``identical`` + 1 equal), measurements
+    of a few coordinates each."""
+    rng = np.random.default_rng([seed, d, k, identical])
+    S = random_fusion_problems(seed, d, k, 1)[0]
+    for j in range(1, identical + 1):
+        S[j] = S[0]
+    pairs = []
+    for j in range(k):
+        H = np.eye(d)[rng.choice(d, size=min(4, d), replace=False)]
+        C = H.T @ H / 0.05
+        pairs.append(
+            InfoPair(c=H.T @ rng.normal(size=H.shape[0]) / 0.05, C=C, s=S[j] @ rng.normal(size=d), S=S[j])
+        )
+    return pairs
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 2**16),
+    st.sampled_from([4, 12, 20]),
+    st.integers(2, 6),
+    st.integers(0, 5),
+    st.sampled_from(["trace_cov", "logdet"]),
+    st.booleans(),
+    st.booleans(),
+)
+@example(1, 20, 5, 4, "trace_cov", False, True)  # every prior identical: the uniform λ
+@example(2, 20, 5, 2, "trace_cov", True, True)  # groups of identical priors, a warm start, ids unsorted
+def test_the_fused_round_equals_the_reference_round(
+    seed: int, d: int, k: int, identical: int, objective: str, warm: bool, shuffled: bool
+) -> None:
+    """FastCore.codkf_update's one compiled call (codkf_round) against kalman.codkf_update — with the compiled
+    fusion (the path it replaces) and with the numpy reference — on the same trusted pairs."""
+    pairs = _round_pairs(seed, d, k, min(identical, k - 1))
+    ids = list(range(k))
+    if shuffled:
+        ids = [int(v) for v in np.random.default_rng(seed).permutation(k) + 3]
+    lam0 = np.random.default_rng(seed + 1).dirichlet(np.ones(k)) if warm else None
+    got = FAST.codkf_update(pairs, objective, "fast", lam0, ids, validate=False)
+    for kern in (FAST.newton, None):  # type: ignore[attr-defined]
+        want = kalman.codkf_update(pairs, objective, "fast", lam0, ids, validate=False, kernels=kern)
+        assert close(got[0], want[0], rtol=1e-9) and close(got[1], want[1], rtol=1e-9)
+        assert np.abs(got[2].lam - want[2].lam).max() <= 1e-9
+        assert close(got[2].S, want[2].S) and close(got[2].s, want[2].s)
+        assert got[2].objective == pytest.approx(want[2].objective, rel=1e-9)
+        assert got[2].support == want[2].support and got[2].solver == "fast"
+        assert got[2].gap <= 1e-10 * max(1.0, abs(got[2].objective)) or got[2].gap <= 2 * want[2].gap + 1e-15
+
+
+def test_the_fused_round_hands_back_what_it_does_not_compute() -> None:
+    """One pair, trace_info, the validating path and malformed ids or lam0 take kalman.codkf_update's way
+    (its results and its errors)."""
+    pairs = _round_pairs(0, 12, 3, 0)
+    one = FAST.codkf_update(pairs[:1], validate=False)
+    assert np.array_equal(one[0], kalman.codkf_update(pairs[:1], validate=False)[0])
+    info = FAST.codkf_update(pairs, "trace_info", validate=False)
+    assert np.array_equal(info[2].lam, kalman.codkf_update(pairs, "trace_info", validate=False)[2].lam)
+    with pytest.raises(ValueError, match="distinct"):
+        FAST.codkf_update(pairs, ids=[0, 0, 1], validate=False)
+    with pytest.raises(FusionError, match="non-finite"):
+        FAST.codkf_update(pairs, lam0=np.array([np.nan, 0.5, 0.5]), validate=False)
+    bad = [pairs[0], InfoPair(c=pairs[1].c, C=pairs[1].C, s=pairs[1].s, S=-np.eye(12))]
+    with pytest.raises(FusionError):
+        FAST.codkf_update(bad, validate=False)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**16), st.sampled_from([2, 12, 20, 110]))
+def test_the_own_pair_equals_the_reference(seed: int, d: int) -> None:
+    """FastCore.make_info_pair (S̄, s̄ from one compiled call) against estimator.make_info_pair."""
+    rng = np.random.default_rng(seed)
+    est = EstimateState(rng.normal(size=d), spd(rng, d))
+    c = rng.normal(size=d)
+    C = np.diag(rng.uniform(0.0, 2.0, size=d))
+    got = FAST.make_info_pair(est, (c, C), validate=False)
+    want = estimator.make_info_pair(est, (c, C), validate=False)
+    assert got.c is c and got.C is C
+    assert close(got.S, want.S, rtol=1e-9) and np.array_equal(got.S, got.S.T)
+    assert close(got.s, want.s, rtol=1e-9, scale=float(np.abs(want.S).max() * np.abs(est.xi).max()))
+
+
+def test_an_own_pair_it_cannot_make_raises_the_reference_error() -> None:
+    est = EstimateState(np.zeros(4), -np.eye(4))
+    c, C = np.zeros(4), np.zeros((4, 4))
+    with pytest.raises(EstimatorError, match="P_bar"):
+        FAST.make_info_pair(est, (c, C), validate=False)
+    with pytest.raises(EstimatorError, match="prior mean"):
+        FAST.make_info_pair(EstimateState(np.full(4, np.nan), np.eye(4)), (c, C), validate=False)

@@ -270,8 +270,9 @@ class HerderCore:
         t: float,
         truth: tuple[Array, Array] | None = None,
         keep_at: int | None = None,
-    ) -> tuple[list[Array], EstimateState | None]:
-        """Own commands (2,) for steps k … k+steps-1, each followed by the prediction it implies; the
+    ) -> tuple[Array | list[Array], EstimateState | None]:
+        """Own commands (2,) for steps k … k+steps-1 (an array (steps, 2) from the compiled stretch, else a
+        list of rows), each followed by the prediction it implies; the
         estimate ends at step k+steps. Without estimation steps = 1 and the command is IC on ``truth``.
 
         ``t`` is the time of step k (the tick's); later steps are at j·dt. Also returns the estimate as it
@@ -295,7 +296,7 @@ class HerderCore:
 
     def _fused_plan(
         self, k: int, steps: int, t: float, keep_at: int | None
-    ) -> tuple[list[Array], EstimateState | None] | None:
+    ) -> tuple[Array, EstimateState | None] | None:
         """:meth:`plan` of an estimating IC herder as one call of the core (:meth:`CoreBackend.ic_plan`: the
         same steps, compiled), or None when the core has no such path (the steps then run one by one)."""
         ctl = self.controller
@@ -322,7 +323,7 @@ class HerderCore:
         if out is None:
             return None
         self.est, self._last = out.est, None
-        return list(out.rows), out.kept
+        return out.rows, out.kept
 
     def predict_through(self, k_from: int, k_to: int) -> None:
         """Command and predict through steps k_from … k_to-1 whose ticks never came (estimating only)."""

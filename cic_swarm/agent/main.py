@@ -568,14 +568,16 @@ class Agent:
             self._publish_plan(k + first, rows[first:])
             self.planned_to = max(self.planned_to, k + len(rows) - 1)
 
-    def _publish_plan(self, k: int, rows: list[Array]) -> None:
-        """One command for step k carrying the rows for k+1 … as its plan (nothing when there are no rows)."""
-        if not rows:
+    def _publish_plan(self, k: int, rows: Array | list[Array]) -> None:
+        """One command for step k carrying the rows for k+1 … as its plan (nothing when there are no rows);
+        ``rows`` (steps, 2), or a list of (2,) rows."""
+        if len(rows) == 0:
             return
         if len(rows) == 1:
             cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])
         else:
-            cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0], plan=np.stack(rows[1:]))
+            rows = np.asarray(rows)  # (a stacked plan: its rows are views, never written)
+            cmd = Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0], plan=rows[1:])
         self.ep.publish(self._cmd_key, cmd)
 
     def _status(self, k: int, nees_k: float | None, age: float, truth: tuple[Array, Array]) -> HerderStatus:

@@ -189,10 +189,13 @@ def make_info_pair(est: EstimateState, meas_info: tuple[Array, Array], *, valida
 
 def neighbours(i: int, positions: dict[int, Array], comm_radius_m: float) -> list[int]:
     """J_i: herders whose reported position is within d_c of herder i's own (i included), ascending."""
-    ids = list(positions)
-    dd = np.array([positions[j] for j in ids]) - positions[i]
-    dist = np.hypot(dd[:, 0], dd[:, 1]).tolist()  # ‖u_j − u_i‖ of every reporter at once
-    return sorted(j for j, r in zip(ids, dist, strict=True) if j == i or r <= comm_radius_m)
+    xi, yi = (float(v) for v in positions[i])
+    near = []
+    for j, p in positions.items():  # (a handful of reporters: Python floats beat the arrays' overhead)
+        pj = p.tolist() if type(p) is np.ndarray else [float(v) for v in p]
+        if j == i or math.hypot(pj[0] - xi, pj[1] - yi) <= comm_radius_m:
+            near.append(j)
+    return sorted(near)
 
 
 def nees(est: EstimateState, xi_true: Array) -> float:

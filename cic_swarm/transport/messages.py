@@ -627,6 +627,9 @@ class _Declared:
     """``run`` and the values of :attr:`LEAVES`, as a tuple."""
     _DEFAULTS: ClassVar[dict[str, Callable[[], Any] | None]] = {}
     """Every field → a maker of its default (None: required), for :meth:`_Message.trusted`."""
+    _SHARED: ClassVar[dict[str, Any]] = {}
+    """The defaults that are one shared value (every default of a declared field: an immutable value, or an
+    array never mutated), filled in by :meth:`_Message.trusted` before the given values."""
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -650,6 +653,11 @@ class _Declared:
         cls.LEAVES = tuple(p for s in cls.FIELDS for p in (s.parts if isinstance(s, _Group) else (s,)))
         cls._GET = operator.attrgetter("run", *(leaf.path for leaf in cls.LEAVES))
         cls._DEFAULTS = {f.name: _default_maker(f) for f in dataclasses.fields(cast(Any, cls))}
+        cls._SHARED = {
+            name: make()
+            for name, make in cls._DEFAULTS.items()
+            if isinstance(make, functools.partial) and make.func is _same
+        }
         setattr(cls, "encode", _encoder(cls.TYPE, cls.LEAVES))  # noqa: B010 (mypy: not a method assignment)
         fields = "".join(f"    {spec.key}\n        {spec.doc}\n" for spec in cls.FIELDS)
         cls.__doc__ = f"{cls.__doc__ or ''}{_FIELDS_HEADING}{fields}"
@@ -686,6 +694,8 @@ class _Message(_Declared):
         """
         msg = object.__new__(cls)
         d = msg.__dict__
+        if len(values) < len(cls._DEFAULTS):
+            d.update(cls._SHARED)
         d.update(values)
         if d.keys() != cls._DEFAULTS.keys():
             for name, default in cls._DEFAULTS.items():

@@ -66,6 +66,12 @@ class CoreBackend(Protocol):
         """(N, 2) rows clipped to v_max: :func:`cic_swarm.core.control.clip_speeds`."""
         ...
 
+    def plant_step(
+        self, model: HerdModel, x: Array, u: Array, udot: Array, dt: float, v_max: float
+    ) -> tuple[Array, Array]:
+        """One forward-Euler step of the truth: (x + T f(x, u), u + T clip(u̇, v_max))."""
+        ...
+
     def ic_law_from_jacobians(
         self,
         f: Array,
@@ -159,6 +165,12 @@ class ReferenceCore:
 
     def clip_speeds(self, udot: Array, v_max: float) -> Array:
         return control.clip_speeds(udot, v_max)
+
+    def plant_step(
+        self, model: HerdModel, x: Array, u: Array, udot: Array, dt: float, v_max: float
+    ) -> tuple[Array, Array]:
+        f = models.evader_velocity(model, x, u)
+        return x + dt * f, u + dt * control.clip_speeds(udot, v_max)
 
     def ic_law_from_jacobians(
         self,
@@ -323,6 +335,15 @@ class FastCore:
 
     def clip_speeds(self, udot: Array, v_max: float) -> Array:
         out: Array = _call(self._k.clip_speeds, udot, float(v_max))
+        return out
+
+    def plant_step(
+        self, model: HerdModel, x: Array, u: Array, udot: Array, dt: float, v_max: float
+    ) -> tuple[Array, Array]:
+        herd = self._herd(model)
+        if herd is None:
+            return self._ref.plant_step(model, x, u, udot, dt, v_max)
+        out: tuple[Array, Array] = _call(self._k.plant_step, x, u, udot, float(dt), float(v_max), *herd)
         return out
 
     def ic_law_from_jacobians(

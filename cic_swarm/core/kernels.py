@@ -1093,3 +1093,27 @@ def prior_information(xi: np.ndarray, P: np.ndarray, c: np.ndarray) -> tuple[np.
     S = 0.5 * (Sm + Sm.T)
     s = np.dot(X.T, np.dot(X, xi))
     return s, S, True
+
+
+@_kernel(_Tuple((_W2, _W2))(_R2, _R2, _R2, nt.float64, nt.float64, *_HERD[2:]))
+def plant_step(
+    x: np.ndarray,
+    u: np.ndarray,
+    udot: np.ndarray,
+    dt: float,
+    v_max: float,
+    kind: np.ndarray,
+    theta: np.ndarray,
+    beta: np.ndarray,
+    tau2: np.ndarray,
+    sigma2: np.ndarray,
+    sat_a: float,
+    has_cohesion: bool,
+    c: float,
+    c_r: float,
+    c_a: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One forward-Euler step of the truth: (x + T f(x, u), u + T clip(u̇)) — :meth:`cic_swarm.world.plant.Plant.step`
+    (:func:`herd_velocity`, :func:`_clip`) in one call."""
+    f = herd_velocity(x, u, kind, theta, beta, tau2, sigma2, sat_a, has_cohesion, c, c_r, c_a)
+    return x + dt * f, u + dt * _clip(udot, v_max)

@@ -55,9 +55,7 @@ class Plant:
         """x ← x + T f(x, u); u ← u + T clip(u̇); k ← k + 1. ``udot`` is (N, 2), clipped here to v_max."""
         if udot.shape != self.u.shape:
             raise ValueError(f"udot has shape {udot.shape}, expected {self.u.shape}")
-        f = self.core.evader_velocity(self.model, self.x, self.u)
-        self.x = self.x + self.dt * f
-        self.u = self.u + self.dt * self.core.clip_speeds(udot, self.v_max)
+        self.x, self.u = self.core.plant_step(self.model, self.x, self.u, udot, self.dt, self.v_max)
         self.k += 1
 
     def min_distance(self) -> float:

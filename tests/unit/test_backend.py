@@ -400,3 +400,19 @@ def test_an_own_pair_it_cannot_make_raises_the_reference_error() -> None:
         FAST.make_info_pair(est, (c, C), validate=False)
     with pytest.raises(EstimatorError, match="prior mean"):
         FAST.make_info_pair(EstimateState(np.full(4, np.nan), np.eye(4)), (c, C), validate=False)
+
+
+@pytest.mark.parametrize(
+    "name", ["paper-5x5-inverse", "paper-5x5-exponential", "paper-3x3-heterogeneous", "paper-massive-50x5"]
+)
+def test_the_plant_step_equals_the_reference(name: str) -> None:
+    """FastCore.plant_step (one compiled call) against the numpy step, on each scenario's herd, with speeds
+    beyond v_max among the commands (the clip)."""
+    sc = load_scenario(name)
+    model, rng = sc.herd_model(), np.random.default_rng(7)
+    x, u = sc.x0(), sc.u0()
+    udot = rng.normal(scale=2.0 * sc.v_max, size=u.shape)
+    got = FAST.plant_step(model, x, u, udot, sc.dt_s, sc.v_max)
+    want = REF.plant_step(model, x, u, udot, sc.dt_s, sc.v_max)
+    assert close(got[0], want[0]) and close(got[1], want[1])
+    assert np.all(np.hypot(*(got[1] - u).T) <= sc.dt_s * sc.v_max * (1 + 1e-12))

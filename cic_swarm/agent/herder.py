@@ -184,12 +184,10 @@ class HerderCore:
         nb = [j for j in neighbours(self.i, dict(positions), self.cfg.comm_radius_m) if j in pairs]
         ids = [self.i] + [j for j in nb if j != self.i]
         lam0 = None
-        if self._lam_prev:
-            prev = np.array([self._lam_prev.get(j, 0.0) for j in ids])
-            fresh = np.array([j not in self._lam_prev for j in ids])
-            if fresh.any():
-                prev[fresh] = 1.0 / len(ids)
-            lam0 = prev / prev.sum() if prev.sum() > 0 else None
+        if self._lam_prev:  # last round's λ; a newcomer starts at 1/k (Python floats: a handful of weights)
+            prev = [self._lam_prev.get(j, 1.0 / len(ids)) for j in ids]
+            total = sum(prev)
+            lam0 = np.array(prev) / total if total > 0 else None
         if self.problems is not None and len(ids) > 1:
             self.problems.append(np.stack([pairs[j].S for j in ids]))
         t0 = self.clock()

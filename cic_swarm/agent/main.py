@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from cic_swarm.agent.herder import HerderCore, TeamCommand
-from cic_swarm.core.estimator import EstimateState, nees, stack
+from cic_swarm.core.estimator import EstimateState
 from cic_swarm.core.faults import LinkFaults
 from cic_swarm.core.kalman import InfoPair
 from cic_swarm.core.models import Array
@@ -485,7 +485,7 @@ class Agent:
         log.debug("herder %d: round %d fused the pairs of %s", self.i, p.r, sorted(pairs))
         age = max(max((v[2] - p.t_sent) * 1e3 for v in got.values()), 0.0)
         assert self.core.est is not None
-        return p.r, float(nees(self.core.est, stack(p.tick.x, p.tick.u))), float(age)
+        return p.r, self.core.core.nees(self.core.est, np.asarray(p.tick.x), np.asarray(p.tick.u)), float(age)
 
     def _count_unheard(self, got: set[int]) -> None:
         """At a round's fusion: the rounds each wanted neighbour has gone unheard — no pair of its in the round

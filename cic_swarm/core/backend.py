@@ -119,6 +119,10 @@ class CoreBackend(Protocol):
         """(c, C, s̄, S̄) of one herder for a round: :func:`cic_swarm.core.estimator.make_info_pair`."""
         ...
 
+    def nees(self, est: EstimateState, x: Array, u: Array) -> float:
+        """eᵀ P⁻¹ e of the estimate against the truth (x (M, 2), u (N, 2)): :func:`cic_swarm.core.estimator.nees`."""
+        ...
+
     def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
         """A herder's stretch of control steps in one call (IC on the estimate, then the known-input
         prediction, per step), or None: then the caller runs the steps one by one (the reference always)."""
@@ -214,6 +218,9 @@ class ReferenceCore:
         self, est: EstimateState, meas_info: tuple[Array, Array], *, validate: bool = True
     ) -> InfoPair:
         return estimator.make_info_pair(est, meas_info, validate=validate)
+
+    def nees(self, est: EstimateState, x: Array, u: Array) -> float:
+        return estimator.nees(est, estimator.stack(x, u))
 
     def ic_plan(self, model: HerdModel, gains: control.ICGains, plan: StretchPlan) -> StretchResult | None:
         return None  # the steps one by one: the reference functions
@@ -436,6 +443,15 @@ class FastCore:
             if ok:
                 return InfoPair.trusted(c=c, C=C, s=s, S=S)
         return estimator.make_info_pair(est, meas_info, validate=validate)
+
+    def nees(self, est: EstimateState, x: Array, u: Array) -> float:
+        """One compiled call (:func:`cic_swarm.core.kernels.nees`); the reference's error when P is not PD."""
+        xf, uf = np.ravel(x), np.ravel(u)
+        if xf.shape[0] + uf.shape[0] == est.xi.shape[0]:
+            value, ok = _call(self._k.nees, est.xi, est.P, xf, uf)
+            if ok:
+                return float(value)
+        return estimator.nees(est, estimator.stack(x, u))
 
     def fusion_derivatives(
         self, S: Array, lam: Array, objective: str

@@ -1117,3 +1117,18 @@ def plant_step(
     (:func:`herd_velocity`, :func:`_clip`) in one call."""
     f = herd_velocity(x, u, kind, theta, beta, tau2, sigma2, sat_a, has_cohesion, c, c_r, c_a)
     return x + dt * f, u + dt * _clip(udot, v_max)
+
+
+@_kernel(_Tuple((nt.float64, nt.boolean))(_R1, _R2, _R1, _R1))
+def nees(xi: np.ndarray, P: np.ndarray, x_true: np.ndarray, u_true: np.ndarray) -> tuple[float, bool]:
+    """(eᵀ P⁻¹ e, PD) with e = ξ − [x; u] (the truth's positions flattened): :func:`cic_swarm.core.estimator.nees`
+    of the stacked truth, by P = L Lᵀ and w = L⁻¹ e (‖w‖²); PD False when P is not positive definite."""
+    m = x_true.shape[0]
+    e = np.empty(xi.shape[0])
+    for a in range(xi.shape[0]):
+        e[a] = xi[a] - (x_true[a] if a < m else u_true[a - m])
+    L, ok = _cholesky(P)
+    if not ok:
+        return 0.0, False
+    w = _lower_solve(L, e)
+    return float(np.dot(w, w)), True

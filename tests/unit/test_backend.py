@@ -416,3 +416,12 @@ def test_the_plant_step_equals_the_reference(name: str) -> None:
     want = REF.plant_step(model, x, u, udot, sc.dt_s, sc.v_max)
     assert close(got[0], want[0]) and close(got[1], want[1])
     assert np.all(np.hypot(*(got[1] - u).T) <= sc.dt_s * sc.v_max * (1 + 1e-12))
+
+
+def test_nees_equals_the_reference() -> None:
+    rng = np.random.default_rng(3)
+    est = EstimateState(rng.normal(size=20), spd(rng, 20))
+    x, u = rng.normal(size=(5, 2)), rng.normal(size=(5, 2))
+    assert FAST.nees(est, x, u) == pytest.approx(REF.nees(est, x, u), rel=1e-10)
+    with pytest.raises(EstimatorError, match="positive definite"):
+        FAST.nees(EstimateState(est.xi, -np.eye(20)), x, u)

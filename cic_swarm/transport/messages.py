@@ -53,6 +53,7 @@ __all__ = [
     "ScenarioDoc",
     "Start",
     "Stop",
+    "SubInfo",
     "Tick",
     "WorldStatus",
     "decode",
@@ -778,6 +779,55 @@ class Info(_Message):
         return int(self.pair.c.shape[0])
 
 
+class SubInfo(_Message):
+    """Herder i -> herder j, every communication round of a local-estimation run (docs/scaling.md §4): i's
+    information pair marginalised on the entities both estimate, with their ids.
+
+    The receiver pads it onto its own entities (zero information elsewhere) and fuses it with
+    ``core.local_estimator.local_update``. Its dimension is the shared one, 2n, not the scenario's D.
+    """
+
+    TYPE: ClassVar[str] = "subinfo"
+    round: int = uint("communication round number")
+    herder: int = uint("the sender i", below="N")
+    to: int = uint("the receiver j", below="N")
+    k: int = uint("the control step of the round")
+    position: FloatArray = f64((2,), "the sender's own position estimate, m")
+    ids: IntArray = i64(
+        ("n",), "the shared entity ids, ascending: evader j is j, herder j is M + j", below="M+N"
+    )
+    pair: InfoPair = group(
+        InfoPair,
+        InfoPair.trusted,
+        "the marginal information pair on `ids` (c, C, s, S), dimension e = 2n, flat on the wire",
+        c=f64(("e",), "measurement information of the sender on `ids`, Hᵀ R⁻¹ z"),
+        C=sym("e", "C = Hᵀ R⁻¹ H on `ids`", definite=False),
+        s=f64(("e",), "s = S ξ̄[ids]"),
+        S=sym("e", "S = (P̄[ids, ids])⁻¹, the inverse of the prior's sub-block", definite=True),
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if problem := self._inconsistent():
+            raise ValueError(f"{self.TYPE}.{problem}")
+
+    @classmethod
+    def _from_wire(cls, wire: dict[str, Any], limits: Limits | None) -> Any:
+        msg = super()._from_wire(wire, limits)
+        if problem := msg._inconsistent():
+            raise DecodeError(f"{cls.TYPE}.{problem}")
+        return msg
+
+    def _inconsistent(self) -> str | None:
+        """What breaks the rules the field specs cannot say (ids ascending, e = 2n), or None."""
+        n, e = int(self.ids.shape[0]), int(self.pair.c.shape[0])
+        if e != 2 * n:
+            return f"pair: dimension e = {e} must be twice the number of ids n = {n}"
+        if n > 1 and bool(np.any(np.diff(self.ids) <= 0)):
+            return f"ids: must be ascending, got {self.ids.tolist()}"
+        return None
+
+
 _EMPTY_PLAN: Final = _frozen(np.zeros((0, 2)))
 """The plan of a command that covers its own step only (shared, read-only)."""
 
@@ -873,11 +923,33 @@ class ScenarioDoc(_Message):
 
 
 Message: TypeAlias = (
-    Tick | Measurement | Info | Command | HerderStatus | WorldStatus | Roster | Start | Stop | ScenarioDoc
+    Tick
+    | Measurement
+    | Info
+    | SubInfo
+    | Command
+    | HerderStatus
+    | WorldStatus
+    | Roster
+    | Start
+    | Stop
+    | ScenarioDoc
 )
 MESSAGE_TYPES: Final[Mapping[str, type[Message]]] = {
     c.TYPE: c
-    for c in (Tick, Measurement, Info, Command, HerderStatus, WorldStatus, Roster, Start, Stop, ScenarioDoc)
+    for c in (
+        Tick,
+        Measurement,
+        Info,
+        SubInfo,
+        Command,
+        HerderStatus,
+        WorldStatus,
+        Roster,
+        Start,
+        Stop,
+        ScenarioDoc,
+    )
 }
 
 _M = TypeVar("_M", bound=_Message)

@@ -39,6 +39,7 @@ from cic_swarm.transport.messages import (
     ScenarioDoc,
     Start,
     Stop,
+    SubInfo,
     Tick,
     WorldStatus,
     decode,
@@ -81,6 +82,14 @@ def make_info(rng: np.random.Generator, m: int = M, n: int = N) -> Info:
     return Info(RUN, round=2, herder=n - 1, k=20, position=rng.normal(size=2), pair=pair)
 
 
+def make_subinfo(rng: np.random.Generator) -> SubInfo:
+    """A sub-state pair on entities 1 (an evader) and M + 1 (a herder): dimension 4, not D."""
+    return SubInfo(
+        RUN, round=2, herder=0, to=1, k=20, position=rng.normal(size=2), ids=np.array([1, M + 1]),
+        pair=make_pair(rng, 4),
+    )  # fmt: skip
+
+
 def make_status(rng: np.random.Generator, **fields: Any) -> HerderStatus:
     defaults: dict[str, Any] = dict(
         k=30,
@@ -107,6 +116,7 @@ def all_messages(rng: np.random.Generator) -> list[Message]:
         Measurement(RUN, k=10, herder=1, indices=np.array([0, 2, 4]), z=rng.normal(size=(3, 2)), R=0.07),
         Measurement(RUN, k=10, herder=0, indices=np.zeros(0, dtype=np.int64), z=np.zeros((0, 2)), R=0.07),
         make_info(rng),
+        make_subinfo(rng),
         Command(RUN, k=3, herder=0, udot=np.array([0.1, -0.2]), plan=rng.normal(size=(9, 2))),
         Command(RUN, k=3, herder=1, udot=np.array([0.1, -0.2])),
         make_status(rng),
@@ -870,3 +880,42 @@ def test_trusted_fills_defaults_and_rejects_unknown_or_missing_fields() -> None:
         Command.trusted(run="r", k=3, udot=np.zeros(2))
     with pytest.raises(TypeError, match="unknown fields"):
         Command.trusted(run="r", k=3, herder=1, udot=np.zeros(2), speed=1.0)
+
+
+# -------------------------------------------------------------------------------------------------
+# SubInfo: the sub-state pair of local estimation (its dimension is the shared one, with the ids)
+# -------------------------------------------------------------------------------------------------
+def test_subinfo_round_trips_with_its_ids_and_a_dimension_below_d() -> None:
+    msg = make_subinfo(np.random.default_rng(3))
+    back = decode(msg.encode(), run=RUN, expect=SubInfo, limits=LIMITS)
+    assert back == msg and back.ids.tolist() == [1, M + 1] and back.pair.dim == 4 < LIMITS.d
+    assert back.encode() == msg.encode()
+    np.testing.assert_array_equal(back.pair.S, msg.pair.S)
+
+
+@pytest.mark.parametrize(
+    ("ids", "d", "match"),
+    [
+        ([M + 1, 1], 4, r"subinfo\.ids: must be ascending, got \[4, 1\]"),
+        ([1], 4, r"subinfo\.pair: dimension e = 4 must be twice the number of ids n = 1"),
+    ],
+)
+def test_subinfo_rejects_ids_that_do_not_fit_its_pair(ids: list[int], d: int, match: str) -> None:
+    rng = np.random.default_rng(4)
+    good = make_subinfo(rng)
+    with pytest.raises(ValueError, match=match):
+        SubInfo(RUN, 2, 0, 1, 20, np.zeros(2), np.array(ids), make_pair(rng, d))
+    wire = msgpack.unpackb(good.encode())
+    wire["ids"] = msgpack.unpackb(SubInfo.trusted(**{**vars(good), "ids": np.array(ids)}).encode())["ids"]
+    wire |= {k: v for k, v in msgpack.unpackb(Info(RUN, 0, 0, 0, np.zeros(2), make_pair(rng, d)).encode()).items()
+             if k in ("c", "C", "s", "S")}  # fmt: skip
+    with pytest.raises(DecodeError, match=match) as err:
+        decode(bytes(msgpack.packb(wire)), run=RUN, expect=SubInfo, limits=LIMITS)
+    assert err.value.reason == "field"
+
+
+def test_subinfo_entity_ids_are_checked_against_the_scenario() -> None:
+    msg = make_subinfo(np.random.default_rng(5))
+    with pytest.raises(DecodeError, match="subinfo.ids") as err:
+        decode(msg.encode(), run=RUN, expect=SubInfo, limits=Limits(evaders=M - 1, herders=N))
+    assert err.value.reason == "limits"

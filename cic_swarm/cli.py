@@ -1222,6 +1222,50 @@ def sweep(
     _guard(go)
 
 
+def _rings(text: str) -> tuple[tuple[int, int], ...]:
+    """``20x10,40x20`` → ((20, 10), (40, 20)): rings of N herders and M evaders, or a ConfigError."""
+    try:
+        rings = tuple((int(n), int(m)) for n, m in (part.lower().split("x") for part in text.split(",")))
+    except ValueError:
+        raise ConfigError(
+            f"--rings: expected comma-separated NxM (herders x evaders), got {text!r}"
+        ) from None
+    if any(n < 1 or m < 1 for n, m in rings):
+        raise ConfigError(f"--rings: counts must be >= 1, got {text!r}")
+    return rings
+
+
+LOCAL_HELP = (
+    "Full-state vs local (sub-state) estimation on the ring scenario, same seeds (docs/scaling.md §4)."
+    "\n\nLocal: each herder estimates only the evaders within its sensing radius and the herders within its "
+    "communication radius (plus the scenario's reach margin), sends each neighbour the marginal of its prior "
+    "on the entities they share (a SubInfo message), fuses by covariance intersection on those, and evaluates "
+    "IC with the entities it knows (the others absent). Full: every herder estimates everything, as sim does."
+    "\n\nAn in-process driver (the world's plant and sensors, the core functions), not sim. Columns: the "
+    "sub-state dimension, the evader RMSE after rounds 1/2/4 and over the second half of the run, ANEES and "
+    "its 95 % chi-square bound, the max evader error at the end, CPU per herder per round, pair bytes "
+    "delivered per round. Progress is shown per run; the first run after install compiles the core (≈ 1 min)."
+)
+
+
+@bench_app.command("local", help=LOCAL_HELP)
+def bench_local(
+    rings: Annotated[
+        str, typer.Option(help="Comma-separated rings NxM: N herders, M evaders (cic_ring_scenario).")
+    ] = "20x10",
+    duration: Annotated[float, typer.Option(min=0.2, help="Simulated time per run [s].")] = 30.0,
+    seeds: Annotated[str, typer.Option(help="Comma-separated scenario seeds; both scopes run each.")] = "0",
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the rows (JSON) here.")] = None,
+) -> None:
+    from cic_swarm.bench.local import run_local_bench
+
+    def go() -> int:
+        run_local_bench(_rings(rings), duration, _ints("--seeds", seeds), console, json_out)
+        return 0
+
+    _guard(go)
+
+
 @bench_app.command("scale")
 def bench_scale(
     herders: Annotated[str, typer.Option(help="Comma-separated herder counts N.")] = "3,5,10,20",

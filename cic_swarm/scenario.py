@@ -37,6 +37,9 @@ MODELS = EVADER_MODELS
 FUSION_OBJECTIVES = ("trace_info", "trace_cov", "logdet")
 FUSION_SOLVERS = ("fast", "cvxpy")
 LINEARISATIONS = ("known_input", "full_jacobian")
+ESTIMATION_SCOPES = ("full", "local")
+"""``full``: every herder estimates every entity (co-dkf.md); ``local``: only those within its reach
+(docs/scaling.md §4, :mod:`cic_swarm.core.local_estimator`)."""
 HERD_CONTROLS = ("individual", "centroid", "centroid_exact")
 
 _T = TypeVar("_T")
@@ -95,6 +98,8 @@ class EstimationSpec:
     solver: str = "fast"
     init_std_m: float = 3.0
     linearisation: str = "known_input"
+    scope: str = "full"  # full | local (ESTIMATION_SCOPES)
+    reach_margin_m: float = 1.0  # local scope: a known entity is kept until its radius plus this
 
 
 @dataclass(frozen=True)
@@ -550,8 +555,19 @@ def _estimation(top: _Reader, dt: float) -> EstimationSpec | None:
         solver=et.string("solver", "fast", choices=FUSION_SOLVERS),
         init_std_m=et.number("init_std_m", 3.0, nonneg=True),
         linearisation=et.string("linearisation", "known_input", choices=LINEARISATIONS),
+        scope=et.string("scope", "full", choices=ESTIMATION_SCOPES),
+        reach_margin_m=et.number("reach_margin_m", 1.0, nonneg=True),
     )
     et.done()
+    if est.scope == "local" and not et.failed("scope"):
+        if est.fusion == "trace_info" and not et.failed("fusion"):
+            et.report(
+                "scope",
+                "'local' needs fusion 'trace_cov' or 'logdet' (trace_info selects one prior, and "
+                "a neighbour's marginal carries no information on the entities it does not share)",
+            )
+        if est.linearisation != "known_input" and not et.failed("linearisation"):
+            et.report("scope", "'local' supports only linearisation 'known_input'")
     ratio = est.comm_period_s / dt
     if not (et.failed("comm_period_s") or top.failed("dt_s")) and (
         abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1
@@ -790,6 +806,8 @@ def _validate_scenario(s: Scenario) -> None:
         problems.add("duration_s", f"shorter than one control step dt_s={s.dt_s}")
     if s.herd.control != "individual" and s.herd.split_at_s is not None and s.herd.split_at_s >= s.duration_s:
         problems.add("herd.split_at_s", f"{s.herd.split_at_s} is not before duration_s={s.duration_s}")
+    if s.estimation is not None and s.estimation.scope == "local" and s.herd.control != "individual":
+        problems.add("estimation.scope", f"'local' needs herd control 'individual', not {s.herd.control!r}")
     x0, u0 = s.x0(), s.u0()
     dmin = np.min(np.linalg.norm(x0[:, None, :] - u0[None, :, :], axis=2))
     if dmin < 1e-6:

@@ -101,6 +101,12 @@ class HerderCore:
     ) -> None:
         if not 0 <= i < scenario.N:
             raise ConfigError(f"herder id {i} is out of range [0, {scenario.N})")
+        if scenario.estimation is not None and scenario.estimation.scope == "local":
+            raise ConfigError(
+                f"{scenario.source}: estimation.scope = 'local' runs only in `cic-swarm bench local` for now "
+                "(its in-process driver); the agents of `sim` and `up` gossip full-state pairs "
+                "(docs/scaling.md §4)"
+            )
         self.scenario = scenario
         self.i = i
         self.M, self.N = scenario.M, scenario.N

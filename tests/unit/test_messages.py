@@ -916,6 +916,6 @@ def test_subinfo_rejects_ids_that_do_not_fit_its_pair(ids: list[int], d: int, ma
 
 def test_subinfo_entity_ids_are_checked_against_the_scenario() -> None:
     msg = make_subinfo(np.random.default_rng(5))
-    with pytest.raises(DecodeError, match="subinfo.ids") as err:
+    with pytest.raises(DecodeError, match=r"subinfo\.ids") as err:
         decode(msg.encode(), run=RUN, expect=SubInfo, limits=Limits(evaders=M - 1, herders=N))
     assert err.value.reason == "limits"

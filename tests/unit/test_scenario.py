@@ -92,6 +92,26 @@ BAD = [
         GOOD + "\n[estimation]\ncomm_period_s = 0.015\n",
         r"comm_period_s: must be a whole multiple",
     ),
+    (
+        "bad scope",
+        GOOD + '\n[estimation]\nscope = "global"\n',
+        r"estimation\.scope: must be one of full, local",
+    ),
+    (
+        "local scope with trace_info",
+        GOOD + '\n[estimation]\nscope = "local"\nfusion = "trace_info"\n',
+        r"estimation\.scope: 'local' needs fusion 'trace_cov' or 'logdet'",
+    ),
+    (
+        "local scope with centroid control",
+        GOOD + '\n[estimation]\nscope = "local"\n[herd]\ncontrol = "centroid"\ngoal = [0.0, 0.0]\n',
+        r"estimation\.scope: 'local' needs herd control 'individual', not 'centroid'",
+    ),
+    (
+        "negative reach margin",
+        GOOD + '\n[estimation]\nscope = "local"\nreach_margin_m = -0.5\n',
+        r"estimation\.reach_margin_m: must be ≥ 0",
+    ),
     ("not TOML", "name = \n", r"t\.toml: not valid TOML"),
     ("herder on evader", GOOD.replace("[-3.0, 0.0]", "[1.0, 0.0]"), r"herders: a herder starts on an evader"),
     (
@@ -320,3 +340,17 @@ def test_overrides_reach_the_network_and_faults_tables() -> None:
         )
     assert [f for f, _ in ei.value.problems] == ["network.drop", "faults[0].kind", "faults[0].at_s"]
     assert "did you mean 'kill'?" in str(ei.value)
+
+
+def test_the_estimation_scope_defaults_to_full_and_local_is_refused_by_the_agents() -> None:
+    from cic_swarm.agent.herder import HerderCore
+
+    full = loads_scenario(GOOD + "\n[estimation]\n", "t.toml")
+    assert full.estimation is not None and full.estimation.scope == "full"
+    local = loads_scenario(GOOD + '\n[estimation]\nscope = "local"\nreach_margin_m = 0.5\n', "t.toml")
+    assert local.estimation is not None and local.estimation.scope == "local"
+    assert local.estimation.reach_margin_m == 0.5
+    with pytest.raises(
+        ConfigError, match=r"t\.toml: estimation\.scope = 'local' runs only in `cic-swarm bench local`"
+    ):
+        HerderCore(local, 0)

@@ -95,6 +95,15 @@ class LocalEstimate:
             raise ValueError(f"LocalEstimate.P must have shape ({d}, {d}), got {self.P.shape}")
         object.__setattr__(self, "ids", ids)
 
+    @classmethod
+    def trusted(cls, ids: IntArray, xi: Array, P: Array) -> LocalEstimate:
+        """A LocalEstimate of arrays already consistent (this module's own results), built without checks."""
+        est = object.__new__(cls)
+        object.__setattr__(est, "ids", ids)
+        object.__setattr__(est, "xi", xi)
+        object.__setattr__(est, "P", P)
+        return est
+
     @property
     def d(self) -> int:
         """The sub-state dimension d_i = 2n."""
@@ -276,7 +285,7 @@ def local_predict(
         out = predict(est.state(), cmd.f, cmd.J_fx, cmd.J_fu, cmd.udot, dt, Q)
     else:
         out = (core or ReferenceCore()).predict(est.state(), cmd.f, cmd.J_fx, cmd.J_fu, cmd.udot, dt, Q)
-    return LocalEstimate(est.ids, out.xi, out.P)
+    return LocalEstimate.trusted(est.ids, out.xi, out.P)
 
 
 @dataclass(frozen=True)
@@ -399,7 +408,7 @@ def local_update(
         list(herders),
         validate=False,  # own pair from prior_information; neighbours' from theirs (or a decoded message)
     )
-    return LocalEstimate(own.ids, xi, P), res
+    return LocalEstimate.trusted(own.ids, xi, P), res
 
 
 def local_nees(est: LocalEstimate, truth: Array) -> float:

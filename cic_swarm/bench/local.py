@@ -20,6 +20,7 @@ import functools
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -238,7 +239,8 @@ class LocalExperiment:
         for h in self.herders:
             ev = h.est.ids < self.M
             err = le.entity_positions(h.est)[ev] - truth[h.est.ids[ev]]
-            rmse.append(float(np.sqrt((err * err).sum() / max(1, int(ev.sum())))))
+            n_known = int(ev.sum())  # (a herder that knows no evader has no evader error: NaN)
+            rmse.append(float(np.sqrt((err * err).sum() / n_known)) if n_known else math.nan)
             nees_.append(le.local_nees(h.est, truth))
             dof.append(h.est.d)
             known.append(int(ev.sum()))
@@ -268,9 +270,14 @@ class LocalExperiment:
 
         tl = self.tally
         rmse, nees_, dof = np.array(tl.rmse), np.array(tl.nees), np.array(tl.dof)
-        ex = rmse.mean(axis=1)  # evader RMSE averaged over herders, per round
-        half = ex.size // 2
-        n_rounds = ex.size
+        n_rounds = rmse.shape[0]
+        half = n_rounds // 2
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a round where no herder knows an evader: NaN
+            ex = np.nanmean(rmse, axis=1)  # evader RMSE averaged over the herders that know one, per round
+            steady = float(np.nanmean(ex[half:]))
+            steady_max = float(np.nanmax(rmse[half:])) if np.isfinite(rmse[half:]).any() else math.nan
+        known = np.array(tl.known)
         err = self.plant.goal.errors(self.plant.x, self.plant.t)
         total_dof = float(dof.sum(axis=1).mean())
         return {
@@ -282,12 +289,18 @@ class LocalExperiment:
             "d_full": 2 * (self.M + self.N),
             "d_mean": float(dof.mean()),
             "shared_dim_mean": float(np.mean(tl.shared)),
-            "evaders_known_min": int(np.min(tl.known)),
-            "rmse_after_round": {str(r): float(ex[r - 1]) for r in AFTER_ROUNDS if r <= n_rounds},
-            "rmse_steady_m": float(ex[half:].mean()),
-            "rmse_steady_max_m": float(rmse[half:].max()),
+            "evaders_known_min": int(known.min()),
+            "evaders_known_end_mean": float(known[-1].mean()),
+            "evader_coverage": float(known.mean() / self.M),
+            "rmse_after_round": {str(r): _num(ex[r - 1]) for r in AFTER_ROUNDS if r <= n_rounds},
+            "rmse_steady_m": _num(steady),
+            "rmse_steady_max_m": _num(steady_max),
             "anees": float(nees_.mean()),
             "anees_upper_95": float(2.0 * gammaincinv(total_dof / 2.0, 0.975) / self.N),
+            "rmse_by_second": [_num(v) for v in _per_second(ex, self.plant.round_every, self.sc.dt_s)],
+            "herder_spread_end_m": float(
+                np.linalg.norm(self.plant.u - self.plant.x.mean(axis=0), axis=1).mean()
+            ),
             "final_error_max_m": float(err.max()),
             "success": bool(err.max() <= self.sc.tolerance_m),
             "cpu_ms_per_herder_round": 1e3 * (tl.cpu_rounds_s + tl.cpu_steps_s) / (self.N * n_rounds),
@@ -295,6 +308,22 @@ class LocalExperiment:
             "wire_kib_per_round": float(np.mean(tl.wire_bytes)) / 1024.0,
             "rounds": n_rounds,
         }
+
+
+def _per_second(ex: Array, round_every: int, dt: float) -> list[float]:
+    """The per-round series ``ex`` averaged over each simulated second (NaN where nobody knew an evader)."""
+    per = max(1, round(1.0 / (round_every * dt)))
+    out = []
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for a in range(0, ex.size, per):
+            out.append(float(np.nanmean(ex[a : a + per])))
+    return out
+
+
+def _num(v: float) -> float | None:
+    """A figure for the JSON rows: None where nobody knew an evader (NaN)."""
+    return float(v) if math.isfinite(v) else None
 
 
 def _advance(bar: Progress, task: TaskID, k: int, _total: int) -> None:
@@ -338,6 +367,7 @@ LOCAL_COLUMNS = (
     "seed",
     "scope",
     "d_i (full d)",
+    "evaders known (end)",
     "RMSE r1 (m)",
     "r2",
     "r4",
@@ -347,6 +377,10 @@ LOCAL_COLUMNS = (
     "CPU/herder/round (ms)",
     "wire KiB/round",
 )
+
+
+def _fmt(v: float | None) -> str:
+    return "—" if v is None else f"{v:.3f}"
 
 
 def render_local_table(rows: list[dict[str, Any]], duration_s: float) -> Table:
@@ -361,8 +395,9 @@ def render_local_table(rows: list[dict[str, Any]], duration_s: float) -> Table:
             str(r["seed"]),
             r["scope"],
             f"{r['d_mean']:.1f} ({r['d_full']})",
-            *(f"{after[str(k)]:.3f}" if str(k) in after else "—" for k in AFTER_ROUNDS),
-            f"{r['rmse_steady_m']:.3f}",
+            f"{r['evaders_known_end_mean']:.1f} of {r['evaders']}",
+            *(_fmt(after.get(str(k))) for k in AFTER_ROUNDS),
+            _fmt(r["rmse_steady_m"]),
             f"{r['anees']:.1f} ({r['anees_upper_95']:.1f})",
             f"{r['final_error_max_m']:.3f}" + ("" if r["success"] else " ✗"),
             f"{r['cpu_ms_per_herder_round']:.2f}",

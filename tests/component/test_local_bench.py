@@ -11,7 +11,9 @@ import pytest
 from rich.console import Console
 
 from cic_swarm.bench.local import LOCAL_COLUMNS, LocalExperiment, ring_scenario, run_local_bench
+from cic_swarm.bench.runtime import cic_ring_scenario
 from cic_swarm.errors import ConfigError
+from cic_swarm.scenario import loads_scenario
 from cic_swarm.sim import run_sim
 
 
@@ -61,3 +63,15 @@ def test_bench_local_prints_the_table_with_its_columns() -> None:
 def test_an_unknown_scope_is_refused() -> None:
     with pytest.raises(ConfigError, match=r"scope must be one of \('full', 'local'\), got 'global'"):
         LocalExperiment(ring_scenario(2, 2, 0.5, seed=0), "global")
+
+
+def test_a_herder_that_knows_no_evader_has_no_evader_error_and_stands_still() -> None:
+    """Sensing radius 0.5 m on a ring of radius 4 m: nobody ever knows an evader — no RMSE (None, not 0),
+    and IC on no evader commands nothing."""
+    text = cic_ring_scenario(4, 0.5, 3).replace("[estimation]\n", "[estimation]\nsensing_radius_m = 0.5\n")
+    sc = loads_scenario(text, "blind.toml")
+    exp = LocalExperiment(sc, "local", cpu=_fake_cpu)
+    out = exp.run()
+    assert out["evaders_known_min"] == 0 and out["evader_coverage"] == 0.0
+    assert out["rmse_steady_m"] is None and out["rmse_after_round"] == {"1": None, "2": None, "4": None}
+    np.testing.assert_array_equal(exp.plant.u, sc.u0())  # u̇ = 0 throughout

@@ -18,7 +18,7 @@ def test_bench_local_runs_both_scopes_and_writes_the_rows(tmp_path: Path) -> Non
     args = ["bench", "local", "--rings", "4x3", "--duration", "0.3", "--seeds", "2", "--json", str(out)]
     r = runner.invoke(app, args, terminal_width=300)
     assert r.exit_code == 0, r.output
-    assert "Full-state vs local estimation" in r.output and "CPU/herder/round (ms)" in r.output
+    assert "Full-state vs local" in r.output and "4×3" in r.output  # (the columns: tests/component)
     rows = json.loads(out.read_text())
     assert [(row["scope"], row["seed"], row["herders"], row["evaders"]) for row in rows] == [
         ("full", 2, 4, 3),

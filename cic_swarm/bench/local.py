@@ -92,6 +92,8 @@ class _Tally:
     wire_bytes: list[int] = field(default_factory=list)
     cpu_rounds_s: float = 0.0
     cpu_steps_s: float = 0.0
+    own_weight: list[float] = field(default_factory=list)
+    model_error: list[float] = field(default_factory=list)
 
 
 def ring_scenario(herders: int, evaders: int, duration_s: float, seed: int, core: str = "fast") -> Scenario:
@@ -223,6 +225,8 @@ class LocalExperiment:
             lam0 = h.warm_start(ids)
             h.est, res = le.local_update(h.est, got, ids, self.cfg.fusion, lam0, self.core)
             h.lam_prev = dict(zip(ids, (float(v) for v in res.lam), strict=True))
+            if len(ids) > 1:
+                self.tally.own_weight.append(float(res.lam[0]))
         self.tally.cpu_rounds_s += self.cpu() - t0
         self.tally.wire_bytes.append(_wire_bytes(pairs, positions, k, r, self.scope))
         self.tally.shared.append(shared)
@@ -235,9 +239,18 @@ class LocalExperiment:
 
     def _record(self) -> None:
         truth = np.concatenate((self.plant.x, self.plant.u))
+        x, u = self.plant.x, self.plant.u
+        f_all = self.core.evader_velocity(self.ctl.model, x, u)  # what the evaders do (every herder acts)
         rmse, nees_, dof, known = [], [], [], []
         for h in self.herders:
             ev = h.est.ids < self.M
+            E, H = h.est.ids[ev], h.est.ids[~ev] - self.M
+            model = h.model_for(self.ctl.model, self.M)
+            if (
+                model is not None
+            ):  # … and what herder i's model says, at the truth, without the herders it lacks
+                f_i = self.core.evader_velocity(model, x[E], u[H])
+                self.tally.model_error.append(float(np.linalg.norm(f_i - f_all[E], axis=1).mean()))
             err = le.entity_positions(h.est)[ev] - truth[h.est.ids[ev]]
             n_known = int(ev.sum())  # (a herder that knows no evader has no evader error: NaN)
             rmse.append(float(np.sqrt((err * err).sum() / n_known)) if n_known else math.nan)
@@ -306,6 +319,8 @@ class LocalExperiment:
             "cpu_ms_per_herder_round": 1e3 * (tl.cpu_rounds_s + tl.cpu_steps_s) / (self.N * n_rounds),
             "cpu_fusion_ms_per_herder_round": 1e3 * tl.cpu_rounds_s / (self.N * n_rounds),
             "wire_kib_per_round": float(np.mean(tl.wire_bytes)) / 1024.0,
+            "own_weight_mean": float(np.mean(tl.own_weight)) if tl.own_weight else None,
+            "model_error_mps": float(np.mean(tl.model_error)) if tl.model_error else None,
             "rounds": n_rounds,
         }
 

@@ -35,6 +35,7 @@ def test_the_full_scope_is_the_sim_round_for_round() -> None:
     np.testing.assert_allclose(np.array(exp.tally.nees), series["nees"][:rounds], rtol=1e-10)
     assert out["final_error_max_m"] == pytest.approx(sim.summary["final_error_max_m"], abs=1e-12)
     assert out["d_mean"] == out["d_full"] == 20
+    assert out["model_error_mps"] == 0.0  # every herder is known: the evader model is the plant's
 
 
 def test_local_scope_estimates_less_sends_less_and_repeats_itself() -> None:
@@ -45,6 +46,7 @@ def test_local_scope_estimates_less_sends_less_and_repeats_itself() -> None:
     assert local["d_mean"] < full["d_full"] == 24  # the far side of the ring is out of reach
     assert local["evaders_known_min"] == 4  # (every evader is within d_m of every herder on this ring)
     assert local["wire_kib_per_round"] < full["wire_kib_per_round"]
+    assert local["model_error_mps"] > 0.0 == full["model_error_mps"]  # the absent herders' push is missing
     # the estimate is still useful: after four rounds below the measurement noise (√R ≈ 0.26 m)
     assert local["rmse_after_round"]["4"] < 0.26 and local["anees"] <= local["anees_upper_95"]
 

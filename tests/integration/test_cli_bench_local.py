@@ -31,3 +31,18 @@ def test_bench_local_names_a_malformed_rings_option() -> None:
     r = runner.invoke(app, ["bench", "local", "--rings", "20by10"], terminal_width=300)
     assert r.exit_code == 2
     assert "--rings: expected comma-separated NxM (herders x evaders), got '20by10'" in r.output
+
+
+def test_sim_refuses_the_local_scope_with_one_line_naming_bench_local(tmp_path: Path) -> None:
+    args = [
+        "sim",
+        "paper-cic-5x5-inverse",
+        "--set",
+        'estimation.scope="local"',
+        "--quiet",
+        "--out",
+        str(tmp_path),
+    ]
+    r = runner.invoke(app, args, terminal_width=300)
+    assert r.exit_code == 2, r.output
+    assert "estimation.scope = 'local' runs only in `cic-swarm bench local`" in r.output

@@ -22,7 +22,10 @@ import sys
 from pathlib import Path
 
 CODE = """
-import time
+import pathlib, time
+import cic_swarm
+if not pathlib.Path(cic_swarm.__file__).resolve().is_relative_to({tree!r}):
+    raise SystemExit(f"imported {{cic_swarm.__file__}}, not the tree {tree!r}")
 from cic_swarm.scenario import load_scenario
 from cic_swarm.sim import run_sim
 sc = load_scenario({scenario!r})
@@ -36,8 +39,11 @@ print(best, sc.duration_s)
 
 def _start(tree: Path, scenario: str, repeat: int) -> subprocess.Popen[str]:
     env = dict(os.environ, PYTHONPATH=str(tree.resolve()))
-    code = CODE.format(scenario=scenario, repeat=repeat)
-    return subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, text=True)
+    code = CODE.format(scenario=scenario, repeat=repeat, tree=str(tree.resolve()))
+    # -P: no working directory in front of PYTHONPATH (run from inside a checkout, `python -c` would import
+    # that checkout's cic_swarm for both trees — the first version of this script measured one tree twice so)
+    cmd = [sys.executable, "-P", "-c", code]
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True)
 
 
 def _read(p: subprocess.Popen[str]) -> tuple[float, float]:

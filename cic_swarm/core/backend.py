@@ -279,9 +279,21 @@ class FastCore:
             self.fusion_value,
             self.identical_groups,
             self.fusion_derivatives,
+            self.fusion_quasi_newton,
+            self.fusion_start,
+        )
+        """The fusion's evaluations, compiled: the quasi-Newton iteration from the diagonal surrogate's
+        optimum (``trace_info`` has a closed form and needs none)."""
+        self.newton_previous = fusion.NewtonKernels(
+            self.simplex_qp,
+            self.fusion_derivatives,
+            self.fusion_value,
+            self.identical_groups,
+            self.fusion_derivatives,
             self.fusion_newton,
         )
-        """The fusion's Newton evaluations, compiled (``trace_info`` has a closed form and needs none)."""
+        """The previous compiled fusion: exact Newton from the uniform λ (:func:`cic_swarm.core.kernels.fusion_newton`),
+        kept as the yardstick of ``cic-swarm bench fusion``."""
         self._packed: weakref.WeakKeyDictionary[HerdModel, tuple[tuple[Any, ...] | None]] = (
             weakref.WeakKeyDictionary()
         )
@@ -430,14 +442,38 @@ class FastCore:
         return groups
 
     def fusion_newton(
-        self, S: Array, objective: str, lam0: Array, gap_tol: float, max_iter: int
+        self, S: Array, objective: str, lam0: Array, gap_tol: float, max_iter: int, warm: bool = False
     ) -> tuple[Array, int, float, float] | None:
         """:func:`cic_swarm.core.fusion._newton` from λ₀ compiled (:func:`cic_swarm.core.kernels.fusion_newton`);
-        None (the reference then solves it) when λ₀ is off the PD cone or a KKT matrix is singular."""
+        None (the reference then solves it) when λ₀ is off the PD cone or a KKT matrix is singular. ``warm``
+        is ignored (the iteration is the same from any λ₀)."""
         lam, iterations, value, gap, status = _call(
             self._k.fusion_newton, S, _OBJECTIVE_CODES[objective], lam0, float(gap_tol), int(max_iter)
         )
         return None if status != 0 else (lam, int(iterations), float(value), float(gap))
+
+    def fusion_quasi_newton(
+        self, S: Array, objective: str, lam0: Array, gap_tol: float, max_iter: int, warm: bool = False
+    ) -> tuple[Array, int, float, float] | None:
+        """The fusion program from λ₀ by quasi-Newton (:func:`cic_swarm.core.kernels.fusion_quasi_newton`):
+        the model starts from the exact Hessian at a warm start (``warm``), from the diagonal surrogate's
+        otherwise. None (the reference then solves it) when λ₀ is off the PD cone or a KKT matrix is
+        singular."""
+        lam, iterations, value, gap, status = _call(
+            self._k.fusion_quasi_newton,
+            S,
+            _OBJECTIVE_CODES[objective],
+            lam0,
+            float(gap_tol),
+            int(max_iter),
+            bool(warm),
+        )
+        return None if status != 0 else (lam, int(iterations), float(value), float(gap))
+
+    def fusion_start(self, S: Array, objective: str) -> Array:
+        """The cold start λ₀: the diagonal surrogate's optimum (:func:`cic_swarm.core.kernels.fusion_start`)."""
+        out: Array = _call(self._k.fusion_start, S, _OBJECTIVE_CODES[objective])
+        return out
 
     def fusion_value(self, S: Array, lam: Array, objective: str) -> float:
         """The natural f at λ (:func:`cic_swarm.core.kernels.fusion_value`), ±inf off the PD cone."""

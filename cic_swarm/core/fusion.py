@@ -74,10 +74,13 @@ Derivatives = Callable[
 ]
 """(S, λ, objective) → (f, g, H, gap) at λ, or None off the PD cone (:func:`_derivatives`)."""
 Value = Callable[[NDArray[np.float64], NDArray[np.float64], str], float]
-Newton = Callable[
-    [NDArray[np.float64], str, NDArray[np.float64], float, int], "tuple[Any, int, float, float] | None"
-]
 """(S, λ, objective) → the natural f at λ, ±inf off the PD cone (:func:`_natural_value` of :func:`_fused`)."""
+Newton = Callable[
+    [NDArray[np.float64], str, NDArray[np.float64], float, int, bool], "tuple[Any, int, float, float] | None"
+]
+"""(S, objective, λ₀, gap_tol, max_iter, warm) → (λ, iterations, f, gap) or None (:attr:`NewtonKernels.newton`)."""
+Start = Callable[[NDArray[np.float64], str], NDArray[np.float64]]
+"""(S, objective) → a cold start λ₀ (k,) on the simplex (:attr:`NewtonKernels.start`)."""
 
 _potrf = scipy.linalg.lapack.dpotrf
 """LAPACK dpotrf: the Cholesky factor of a symmetric positive definite matrix."""
@@ -100,7 +103,9 @@ class FusionResult:
         ``logdet`` → log det S. Always evaluated exactly at ``lam``, never a solver's report.
     gap : Frank–Wolfe certificate, ≥ 0 and ≥ |f(λ) − f*| (table of spec §4).
     support : number of weights λ_j > 1e-9.
-    iterations : Newton iterations (``fast``) or interior-point iterations (``cvxpy``); 0 for closed forms.
+    iterations : Newton iterations (``fast`` on the reference evaluations), quasi-Newton steps (``fast`` on
+        the compiled core's, :func:`cic_swarm.core.kernels.fusion_quasi_newton`) or interior-point iterations
+        (``cvxpy``); 0 for closed forms.
     solver : ``"fast"`` or ``"cvxpy"``.
     """
 
@@ -530,9 +535,14 @@ class NewtonKernels:
     """(S, λ, objective) → (f, ·, ·, gap) at a returned λ that the iteration did not end on (identical priors
     shared out); None: :func:`_first_order` (the reference's own evaluation)."""
     newton: Newton | None = None
-    """The whole iteration, (S, objective, λ₀, gap_tol, max_iter) → (λ, iterations, f, gap) as
-    :func:`_newton` returns them, or None to hand the problem to :func:`_newton` with the evaluations above
-    (a λ₀ off the PD cone, a singular KKT matrix); None here: :func:`_newton` always."""
+    """The whole iteration, (S, objective, λ₀, gap_tol, max_iter, warm) → (λ, iterations, f, gap) as
+    :func:`_newton` returns them (``warm``: λ₀ is the caller's warm start, not the cold start), or None to
+    hand the problem to :func:`_newton` with the evaluations above (a λ₀ off the PD cone, a singular KKT
+    matrix); None here: :func:`_newton` always. The iteration may be another method than Newton's (the
+    compiled core's is quasi-Newton) if it stops on the same exact gap."""
+    start: Start | None = None
+    """The cold start of :attr:`newton` over the distinct priors, (S, objective) → λ₀; None: the uniform λ
+    (the reference's, and :func:`_newton`'s always)."""
 
 
 REFERENCE_KERNELS = NewtonKernels()
@@ -678,10 +688,13 @@ def _solve_fast(
     m = len(groups)
     out = None
     if kern.newton is not None:  # the whole iteration in one call (None: it hands back to the reference)
-        w0 = np.full(m, 1.0 / m)
         if start is not None:
             w0 = _project_simplex(np.array([start[grp].sum() for grp in groups]))
-        out = kern.newton(reps, objective, w0, gap_tol, max_iter)
+        elif kern.start is not None:
+            w0 = kern.start(reps, objective)
+        else:
+            w0 = np.full(m, 1.0 / m)
+        out = kern.newton(reps, objective, w0, gap_tol, max_iter, start is not None)
     if out is None:
         der = None
         if start is not None:  # the warm start, if its fused information is positive definite

@@ -710,6 +710,330 @@ def fusion_newton(
     return lam, iterations, value, gap, 0
 
 
+@_jit
+def _lower_inverse_rows(L: np.ndarray) -> np.ndarray:
+    """L⁻¹ of a lower-triangular L (d, d) by forward substitution, row by row (what LAPACK trtri computes).
+
+    X[r, :r] = −(Σ_{m<r} L[r, m] X[m, :r]) / L[r, r]: the inner loop is an axpy along a row (contiguous,
+    vectorised), ≈ 4× faster at d = 110 than :func:`_lower_inverse`'s column-wise dot products.
+    """
+    d = L.shape[0]
+    X = np.zeros((d, d))
+    for r in range(d):
+        for m in range(r):
+            a = L[r, m]
+            if a != 0.0:
+                for c in range(m + 1):
+                    X[r, c] -= a * X[m, c]
+        inv = 1.0 / L[r, r]
+        for c in range(r):
+            X[r, c] *= inv
+        X[r, r] = inv
+    return X
+
+
+@_jit
+def _hessian(S: np.ndarray, P: np.ndarray, W: np.ndarray, objective: int) -> np.ndarray:
+    """The exact Hessian (k, k) of the minimised f at P = S(λ)⁻¹ (W = P² for ``trace_cov``, unused otherwise):
+    trace_cov H_jm = 2 Tr(P S_j P S_m P), logdet H_jm = Tr(P S_j P S_m) — two (resp. one) stacked products
+    (k d, d)·(d, d), the arithmetic of :func:`_fusion_derivatives`."""
+    k, d, _ = S.shape
+    G = np.dot(S.reshape(k * d, d), P).reshape(k, d, d)  # S_j P = (P S_j)ᵀ
+    Gt = np.empty((k, d, d))
+    for m in range(k):
+        Gt[m] = G[m].T
+    if objective == TRACE_COV:
+        C = np.dot(S.reshape(k * d, d), W).reshape(k, d * d)  # C_j = S_j P²
+        Hm = 2.0 * np.dot(C, Gt.reshape(k, d * d).T)
+    else:
+        Hm = np.dot(Gt.reshape(k, d * d), G.reshape(k, d * d).T)
+    H = np.empty((k, k))
+    for j in range(k):
+        for m in range(k):
+            H[j, m] = 0.5 * (Hm[j, m] + Hm[m, j])
+    return H
+
+
+@_jit
+def _exact_hessian(S: np.ndarray, P: np.ndarray, objective: int) -> np.ndarray:
+    """:func:`_hessian` at P = S(λ)⁻¹ (forms P² for ``trace_cov``)."""
+    if objective == TRACE_COV:
+        return _hessian(S, P, np.dot(P, P), objective)
+    return _hessian(S, P, P, objective)
+
+
+@_jit
+def _first_order(
+    S: np.ndarray, lam: np.ndarray, objective: int
+) -> tuple[float, np.ndarray, float, np.ndarray, bool]:
+    """(f, g, gap, P, PD): :func:`cic_swarm.core.fusion._first_order` — the natural f, the gradient of the
+    minimised f, the Frank–Wolfe gap and P = S(λ)⁻¹ = L⁻ᵀ L⁻¹:
+    trace_cov g_j = −⟨S_j, P²⟩;  logdet g_j = −⟨S_j, P⟩;  gap = gᵀλ − min_j g_j."""
+    k, d, _ = S.shape
+    _, L, ok = _fused_cholesky(S, lam)
+    if not ok:
+        return 0.0, np.zeros(k), 0.0, L, False
+    X = _lower_inverse_rows(L)
+    Pm = np.dot(X.T, X)
+    P = 0.5 * (Pm + Pm.T)
+    value = 0.0
+    if objective == TRACE_COV:
+        W = np.dot(P, P)
+        for a in range(d):
+            value += P[a, a]
+    else:
+        W = P
+        for a in range(d):
+            value += math.log(L[a, a])
+        value *= 2.0
+    g = -np.dot(S.reshape(k, d * d), W.reshape(d * d))
+    gl = 0.0
+    gmin = math.inf
+    for j in range(k):
+        gl += g[j] * lam[j]
+        gmin = min(gmin, g[j])
+    return value, g, max(0.0, gl - gmin), P, True
+
+
+@_jit
+def _value_rows(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, bool]:
+    """(f, PD): :func:`_fusion_value` with :func:`_lower_inverse_rows` (Tr S⁻¹ = ‖L⁻¹‖_F², log det S)."""
+    _, L, ok = _fused_cholesky(S, lam)
+    if not ok:
+        return 0.0, False
+    d = L.shape[0]
+    v = 0.0
+    if objective == LOGDET:
+        for a in range(d):
+            v += math.log(L[a, a])
+        return 2.0 * v, True
+    X = _lower_inverse_rows(L)
+    for a in range(d):
+        for b in range(a + 1):
+            v += X[a, b] * X[a, b]
+    return v, True
+
+
+@_jit
+def _surrogate(D: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """The diagonal surrogate of the minimised f (each S_j replaced by its diagonal D_j (k, d)) at λ:
+    s = Σ_j λ_j D_j;  trace_cov f̃ = Σ_a 1/s_a, g̃_j = −Σ_a D_ja/s_a², H̃_jm = 2 Σ_a D_ja D_ma/s_a³;
+    logdet f̃ = −Σ_a log s_a, g̃_j = −Σ_a D_ja/s_a, H̃_jm = Σ_a D_ja D_ma/s_a². Exact when every S_j is
+    diagonal; O(k² d), no d×d product."""
+    k, d = D.shape
+    s = np.dot(lam, D)
+    f = 0.0
+    w1 = np.empty(d)
+    w2 = np.empty(d)
+    for a in range(d):
+        if objective == TRACE_COV:
+            f += 1.0 / s[a]
+            w1[a] = 1.0 / (s[a] * s[a])
+            w2[a] = 2.0 / (s[a] * s[a] * s[a])
+        else:
+            f -= math.log(s[a])
+            w1[a] = 1.0 / s[a]
+            w2[a] = 1.0 / (s[a] * s[a])
+    g = np.empty(k)
+    H = np.empty((k, k))
+    for j in range(k):
+        t = 0.0
+        for a in range(d):
+            t += D[j, a] * w1[a]
+        g[j] = -t
+        for m in range(j + 1):
+            t = 0.0
+            for a in range(d):
+                t += D[j, a] * D[m, a] * w2[a]
+            H[j, m] = t
+            H[m, j] = t
+    return f, g, H
+
+
+_SURROGATE_ITER = 30
+
+
+@_jit
+def _diagonals(S: np.ndarray) -> np.ndarray:
+    """D (k, d): the diagonal of every S_j."""
+    k, d, _ = S.shape
+    D = np.empty((k, d))
+    for j in range(k):
+        for a in range(d):
+            D[j, a] = S[j, a, a]
+    return D
+
+
+@_kernel(_W1(_R3, nt.int64))
+def fusion_start(S: np.ndarray, objective: int) -> np.ndarray:
+    """A cold start λ₀ (k,) for :func:`fusion_quasi_newton`: the minimiser over the simplex of the diagonal
+    surrogate (:func:`_surrogate`), by damped Newton with the active-set QP from the uniform λ (at most 30
+    steps, O(k² d) each). Any λ on the simplex is a valid start; this one is typically 10–30× closer in f
+    to the optimum than the uniform λ on CIC-like problems, which saves two to four quasi-Newton steps."""
+    k = S.shape[0]
+    D = _diagonals(S)
+    lam = np.full(k, 1.0 / k)
+    for _ in range(_SURROGATE_ITER):
+        f, g, H = _surrogate(D, lam, objective)
+        gl = 0.0
+        gmin = math.inf
+        trH = 0.0
+        for j in range(k):
+            gl += g[j] * lam[j]
+            gmin = min(gmin, g[j])
+            trH += H[j, j]
+        if gl - gmin <= 1e-12 * max(1.0, abs(f)):
+            break
+        Hmu = H.copy()
+        for j in range(k):
+            Hmu[j, j] += 1e-12 * max(trH / k, 2.2250738585072014e-308)
+        step, ok = _simplex_qp(Hmu, g - gl, lam)
+        if not ok:
+            break
+        slope = 0.0
+        for j in range(k):
+            slope += (g[j] - gl) * step[j]
+        if not slope < 0.0:
+            break
+        t = 1.0
+        moved = False
+        while -t * slope > _ROUNDOFF * max(1.0, abs(f)):
+            trial = _simplex_point(lam, t, step)
+            if _surrogate(D, trial, objective)[0] <= f + _ARMIJO * t * slope:
+                lam = trial
+                moved = True
+                break
+            t *= 0.5
+        if not moved:
+            break
+    return lam
+
+
+_QN_EXACT_EVERY = 10
+"""Quasi-Newton steps after which the model is replaced by the exact Hessian (a safety net, rarely reached)."""
+
+
+@_kernel(
+    _Tuple((_W1, nt.int64, nt.float64, nt.float64, nt.int64))(
+        _R3, nt.int64, _R1, nt.float64, nt.int64, nt.boolean
+    )
+)
+def fusion_quasi_newton(
+    S: np.ndarray, objective: int, lam0: np.ndarray, gap_tol: float, max_iter: int, exact_start: bool
+) -> tuple[np.ndarray, int, float, float, int]:
+    """(λ, iterations, f, gap, status): the fusion program of :func:`cic_swarm.core.fusion._newton` solved by
+    a quasi-Newton method on the simplex — the same QP step, Armijo search, round-off fallback and stop on the
+    exact Frank–Wolfe gap, but the model Hessian B is not the exact one at every step:
+
+    B₀ = the diagonal surrogate's Hessian at λ₀ (:func:`_surrogate`, no d×d product), then BFGS updates
+    B ← B − B s sᵀ B / sᵀBs + y yᵀ / sᵀy (s = λ₊ − λ, y = g₊ − g; skipped when sᵀy ≤ 1e-12 sᵀBs); the exact
+    Hessian (2k d×d products) replaces B after a backtracked step, when B gives no descent, and every 10 steps.
+    Each step costs one first-order evaluation (factor, L⁻¹, P, P², g: ≈ 3 d×d products) instead of Newton's
+    2k + 3, so at d = 110 a solve needs ≈ 3× fewer products although it takes more (cheaper) steps.
+    status: as :func:`fusion_newton` (0 done, 1 S(λ₀) not PD, 2 a singular KKT matrix).
+    """
+    k = S.shape[0]
+    lam = lam0.copy()
+    value, g, gap, P, ok = _first_order(S, lam, objective)
+    if not ok:
+        return lam, 0, 0.0, 0.0, 1
+    exact = exact_start and not gap <= gap_tol * max(1.0, abs(value))
+    if exact:
+        B = _exact_hessian(S, P, objective)
+    else:
+        B = _surrogate(_diagonals(S), lam, objective)[2]
+    since_exact = 0
+    iterations = 0
+    while True:
+        if gap <= gap_tol * max(1.0, abs(value)) or iterations >= max_iter:
+            break
+        if since_exact >= _QN_EXACT_EVERY and not exact:
+            B = _exact_hessian(S, P, objective)
+            exact = True
+            since_exact = 0
+        f = value if objective == TRACE_COV else -value
+        trB = 0.0
+        gl = 0.0
+        for j in range(k):
+            trB += B[j, j]
+            gl += g[j] * lam[j]
+        Bmu = B.copy()
+        for j in range(k):
+            Bmu[j, j] += 1e-12 * max(trB / k, 2.2250738585072014e-308)
+        g_c = g - gl
+        step, qp_ok = _simplex_qp(Bmu, g_c, lam)
+        if not qp_ok:
+            return lam, iterations, value, gap, 2
+        slope = 0.0
+        for j in range(k):
+            slope += g_c[j] * step[j]
+        if not slope < 0.0:
+            if exact:
+                break
+            B = _exact_hessian(S, P, objective)  # a worn model: retry with the exact Hessian
+            exact = True
+            since_exact = 0
+            continue
+        allowance = _ROUNDOFF * max(1.0, abs(f))
+        accepted = False
+        have_first = False
+        backtracked = False
+        trial = lam
+        value_n, g_n, gap_n, P_n = value, g, gap, P
+        t = 1.0
+        while -t * slope > allowance:  # Armijo backtracking; the full step gets its first order at once
+            trial = _simplex_point(lam, t, step)
+            if t == 1.0:
+                value_n, g_n, gap_n, P_n, pd = _first_order(S, trial, objective)
+                have_first = pd
+                v = value_n
+            else:
+                v, pd = _value_rows(S, trial, objective)
+            f_trial = (v if objective == TRACE_COV else -v) if pd else math.inf
+            if f_trial <= f + _ARMIJO * t * slope + allowance:
+                accepted = True
+                backtracked = t < 1.0
+                break
+            t *= 0.5
+        if accepted and not have_first:
+            value_n, g_n, gap_n, P_n, pd = _first_order(S, trial, objective)
+            if not pd:
+                break
+        if not accepted:  # f flat at round-off along the step: judge by the gap (full step, then halved)
+            t = 1.0
+            for _ in range(_GAP_HALVINGS):
+                trial = _simplex_point(lam, t, step)
+                value_n, g_n, gap_n, P_n, pd = _first_order(S, trial, objective)
+                if pd and gap_n < gap:
+                    accepted = True
+                    break
+                t *= 0.5
+            if not accepted:
+                break
+        s = trial - lam
+        y = g_n - g
+        lam, value, g, gap, P = trial, value_n, g_n, gap_n, P_n
+        iterations += 1
+        since_exact += 1
+        if backtracked:  # the model overshot: the exact Hessian at the new point
+            B = _exact_hessian(S, P, objective)
+            exact = True
+            since_exact = 0
+            continue
+        Bs = np.dot(B, s)
+        sBs = 0.0
+        sy = 0.0
+        for j in range(k):
+            sBs += s[j] * Bs[j]
+            sy += s[j] * y[j]
+        if sBs > 0.0 and sy > 1e-12 * sBs:
+            for j in range(k):
+                for m in range(k):
+                    B[j, m] += y[j] * y[m] / sy - Bs[j] * Bs[m] / sBs
+            exact = False
+    return lam, iterations, value, gap, 0
+
+
 @_kernel(_Tuple((_W1, nt.boolean))(_R2, _R1, _R1))
 def simplex_qp(H: np.ndarray, g: np.ndarray, lam: np.ndarray) -> tuple[np.ndarray, bool]:
     """(δ, ok): :func:`cic_swarm.core.fusion._simplex_qp` (see :func:`_simplex_qp`)."""

@@ -47,12 +47,21 @@ class FusionBenchRow(TypedDict):
     fast_median_ms: float
     """the fast solver on the numpy reference evaluations (the oracle)."""
     compiled_median_ms: float
-    """the same solver on the compiled core's evaluations (``FastCore.newton``), timed alternately with it."""
+    """the compiled core's solver (``FastCore.newton``: quasi-Newton from the diagonal surrogate's optimum),
+    timed alternately with the others."""
+    previous_median_ms: float
+    """the previous compiled solver (``FastCore.newton_previous``: exact Newton from the uniform λ)."""
     compiled_speedup: float
     """fast_median_ms / compiled_median_ms."""
+    previous_speedup: float
+    """previous_median_ms / compiled_median_ms (the two timed in the same run, alternately)."""
     compiled_rel_diff_max: float
-    """max over the problems of |f(λ_compiled) − f(λ_reference)| / |f(λ_reference)|."""
+    """max over the problems of |f(λ_compiled) − f(λ_reference)| / |f(λ_reference)| (and the same for the
+    previous compiled solver, whichever is larger)."""
     fast_max_iterations: int
+    """max Newton iterations of the reference (and of the previous compiled solver, the same method)."""
+    compiled_max_iterations: int
+    """max quasi-Newton steps of the compiled solver."""
     fast_max_gap: float
     """max over the problems of the fast solver's Frank–Wolfe gap (absolute)."""
     cvxpy_status: str
@@ -353,24 +362,34 @@ def run_fusion_bench(
             batch = random_fusion_problems(seed, d, k, problems)
             times: list[float] = []
             times_c: list[float] = []
+            times_p: list[float] = []
+            iters_c: list[int] = []
             f_fast: list[float] = []
             gaps: list[float] = []
             iters: list[int] = []
             rel_c: list[float] = []
             for S in batch:
-                for _ in range(repeats):  # reference and compiled evaluations alternately
+                for _ in range(repeats):  # reference, previous and compiled alternately
                     t0 = clock()
                     res = solve_fast(S, objective)
                     times.append(clock() - t0)
                     t0 = clock()
+                    res_p = solve_fast(S, objective, kernels=compiled.newton_previous)
+                    times_p.append(clock() - t0)
+                    t0 = clock()
                     res_c = solve_fast(S, objective, kernels=compiled.newton)
                     times_c.append(clock() - t0)
                 f_fast.append(res.objective)
-                gaps.append(max(res.gap, res_c.gap))
-                iters.append(max(res.iterations, res_c.iterations))
-                rel_c.append(abs(res_c.objective - res.objective) / max(abs(res.objective), 1e-300))
+                gaps.append(max(res.gap, res_p.gap, res_c.gap))
+                iters.append(max(res.iterations, res_p.iterations))
+                iters_c.append(res_c.iterations)
+                scale = max(abs(res.objective), 1e-300)
+                rel_c.append(
+                    max(abs(res_c.objective - res.objective), abs(res_p.objective - res.objective)) / scale
+                )
             fast_ms = 1e3 * statistics.median(times)
             compiled_ms = 1e3 * statistics.median(times_c)
+            previous_ms = 1e3 * statistics.median(times_p)
 
             if any(d0 <= d and k0 <= k for d0, k0 in exceeded):
                 d0, k0 = next((d0, k0) for d0, k0 in exceeded if d0 <= d and k0 <= k)
@@ -406,9 +425,12 @@ def run_fusion_bench(
                     problems=problems,
                     fast_median_ms=fast_ms,
                     compiled_median_ms=compiled_ms,
+                    previous_median_ms=previous_ms,
                     compiled_speedup=fast_ms / max(compiled_ms, 1e-12),
+                    previous_speedup=previous_ms / max(compiled_ms, 1e-12),
                     compiled_rel_diff_max=max(rel_c),
                     fast_max_iterations=max(iters),
+                    compiled_max_iterations=max(iters_c),
                     fast_max_gap=max(gaps),
                     cvxpy_status=outcome["status"],
                     cvxpy_solved=len(solved),
@@ -428,27 +450,32 @@ def run_fusion_bench(
 def render_fusion_table(rows: Sequence[FusionBenchRow], console: Console | None = None) -> Table:
     """The benchmark as a rich table (printed to ``console`` when given).
 
-    Columns: d, k, fast median [ms], cvxpy median [ms] (or "exceeded (<why>)"; "(n/m)" when only n of the
-    m problems finished), ratio cvxpy/fast, max |f_fast − f_cvxpy|/|f|, max fast gap, max fast iterations.
+    Columns: d, k, the medians [ms] of the fast solver on the numpy reference, of the previous compiled
+    solver (exact Newton) and of the compiled one (quasi-Newton), the ratios reference/compiled and
+    previous/compiled (same run), cvxpy median [ms] (or "exceeded (<why>)"; "(n/m)" when only n of the m
+    problems finished), the ratios cvxpy/fast and cvxpy/compiled, max |f_fast − f_cvxpy|/|f|, max
+    |f_compiled − f_fast|/|f|, the max gap, and the max iterations (Newton; quasi-Newton).
     """
     objective = rows[0]["objective"] if rows else "?"
     table = Table(
-        title=f"CO-DKF prior fusion ({objective}): the fast solver on the numpy reference and on the compiled "
-        "core, vs CVXPY/Clarabel"
+        title=f"CO-DKF prior fusion ({objective}): the fast solver on the numpy reference, the previous compiled "
+        "(Newton) and the compiled (quasi-Newton) core, vs CVXPY/Clarabel"
     )
     for name in (
         "d",
         "k",
         "fast median [ms]",
+        "previous compiled [ms]",
         "compiled median [ms]",
         "reference / compiled",
+        "previous / compiled",
         "cvxpy median [ms]",
         "cvxpy / fast",
         "cvxpy / compiled",
         "|Δf|/|f| cvxpy",
         "|Δf|/|f| compiled",
         "gap",
-        "iters",
+        "iters (Newton; quasi-Newton)",
     ):
         table.add_column(name, justify="right")
     for r in rows:
@@ -462,15 +489,17 @@ def render_fusion_table(rows: Sequence[FusionBenchRow], console: Console | None 
             str(r["d"]),
             str(r["k"]),
             f"{r['fast_median_ms']:.2f}",
+            f"{r['previous_median_ms']:.2f}",
             f"{r['compiled_median_ms']:.2f}",
             f"{r['compiled_speedup']:.1f}×",
+            f"{r['previous_speedup']:.2f}×",
             cvx,
             "—" if r["ratio"] is None else f"{r['ratio']:.0f}×",
             "—" if r["compiled_ratio"] is None else f"{r['compiled_ratio']:.0f}×",
             "—" if r["rel_diff_max"] is None else f"{r['rel_diff_max']:.1e}",
             f"{r['compiled_rel_diff_max']:.1e}",
             f"{r['fast_max_gap']:.1e}",
-            str(r["fast_max_iterations"]),
+            f"{r['fast_max_iterations']}; {r['compiled_max_iterations']}",
         )
     if console is not None:
         console.print(table)

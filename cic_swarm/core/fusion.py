@@ -640,8 +640,10 @@ def solve_fast(
     S_stack : (k, d, d) prior informations S_j = P̄_j⁻¹, symmetric positive definite, neighbours in
         ascending herder index.
     objective : ``"trace_info"``, ``"trace_cov"`` or ``"logdet"``.
-    lam0 : (k,) warm start (e.g. last round's λ), projected onto the simplex; uniform when None or when its
-        fused information is not positive definite. Ignored by ``trace_info``.
+    lam0 : (k,) warm start (e.g. last round's λ), projected onto the simplex; when None, the uniform λ (or
+        ``kernels.start``'s cold start: the compiled core's is the diagonal surrogate's optimum when it beats
+        the uniform λ); uniform when its fused information is not positive definite. Ignored by
+        ``trace_info``.
     gap_tol : relative stopping tolerance on the Frank–Wolfe gap.
     max_iter : safety net on the number of Newton iterations (the stop is the gap).
     kernels : the Newton iteration's evaluations (:class:`NewtonKernels`); None = this module's (reference).

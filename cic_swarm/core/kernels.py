@@ -733,6 +733,25 @@ def _lower_inverse_rows(L: np.ndarray) -> np.ndarray:
 
 
 @_jit
+def _gram_lower(X: np.ndarray) -> np.ndarray:
+    """XᵀX (d, d) of a lower-triangular X, exactly symmetric: P[a, b] = Σ_{r ≥ a ≥ b} X[r, a] X[r, b] on the
+    lower triangle (d³/6 multiply-adds, rows contiguous), mirrored — ≈ 25 % faster at d = 110 than a dense
+    gemm followed by the symmetrisation."""
+    d = X.shape[0]
+    P = np.zeros((d, d))
+    for r in range(d):
+        for a in range(r + 1):
+            xa = X[r, a]
+            if xa != 0.0:
+                for b in range(a + 1):
+                    P[a, b] += xa * X[r, b]
+    for a in range(d):
+        for b in range(a):
+            P[b, a] = P[a, b]
+    return P
+
+
+@_jit
 def _hessian(S: np.ndarray, P: np.ndarray, W: np.ndarray, objective: int) -> np.ndarray:
     """The exact Hessian (k, k) of the minimised f at P = S(λ)⁻¹ (W = P² for ``trace_cov``, unused otherwise):
     trace_cov H_jm = 2 Tr(P S_j P S_m P), logdet H_jm = Tr(P S_j P S_m) — two (resp. one) stacked products
@@ -773,9 +792,7 @@ def _first_order(
     _, L, ok = _fused_cholesky(S, lam)
     if not ok:
         return 0.0, np.zeros(k), 0.0, L, False
-    X = _lower_inverse_rows(L)
-    Pm = np.dot(X.T, X)
-    P = 0.5 * (Pm + Pm.T)
+    P = _gram_lower(_lower_inverse_rows(L))  # P = L⁻ᵀ L⁻¹
     value = 0.0
     if objective == TRACE_COV:
         W = np.dot(P, P)
@@ -904,13 +921,23 @@ def fusion_start(S: np.ndarray, objective: int) -> np.ndarray:
                 moved = True
                 break
             t *= 0.5
-        if not moved:
-            break
+        if not moved:  # the decrease is below f's resolution: take the full step if it lowers the gap
+            trial = _simplex_point(lam, 1.0, step)
+            g_t = _surrogate(D, trial, objective)[1]
+            gl_t = 0.0
+            gmin_t = math.inf
+            for j in range(k):
+                gl_t += g_t[j] * trial[j]
+                gmin_t = min(gmin_t, g_t[j])
+            if not gl_t - gmin_t < gl - gmin:
+                break
+            lam = trial
     return lam
 
 
-_QN_EXACT_EVERY = 10
-"""Quasi-Newton steps after which the model is replaced by the exact Hessian (a safety net, rarely reached)."""
+_QN_MAX_STEPS = 20
+"""Quasi-Newton steps after which the iteration goes on with exact Newton steps (a safety net: CIC-like
+problems take 3–10; generic ill-conditioned ones can converge only linearly under BFGS)."""
 
 
 @_kernel(
@@ -919,38 +946,47 @@ _QN_EXACT_EVERY = 10
     )
 )
 def fusion_quasi_newton(
-    S: np.ndarray, objective: int, lam0: np.ndarray, gap_tol: float, max_iter: int, exact_start: bool
+    S: np.ndarray, objective: int, lam0: np.ndarray, gap_tol: float, max_iter: int, warm: bool
 ) -> tuple[np.ndarray, int, float, float, int]:
     """(λ, iterations, f, gap, status): the fusion program of :func:`cic_swarm.core.fusion._newton` solved by
     a quasi-Newton method on the simplex — the same QP step, Armijo search, round-off fallback and stop on the
-    exact Frank–Wolfe gap, but the model Hessian B is not the exact one at every step:
+    exact Frank–Wolfe gap, but the model Hessian B is not the exact one at every step.
 
-    B₀ = the diagonal surrogate's Hessian at λ₀ (:func:`_surrogate`, no d×d product), then BFGS updates
-    B ← B − B s sᵀ B / sᵀBs + y yᵀ / sᵀy (s = λ₊ − λ, y = g₊ − g; skipped when sᵀy ≤ 1e-12 sᵀBs); the exact
-    Hessian (2k d×d products) replaces B after a backtracked step, when B gives no descent, and every 10 steps.
-    Each step costs one first-order evaluation (factor, L⁻¹, P, P², g: ≈ 3 d×d products) instead of Newton's
-    2k + 3, so at d = 110 a solve needs ≈ 3× fewer products although it takes more (cheaper) steps.
-    status: as :func:`fusion_newton` (0 done, 1 S(λ₀) not PD, 2 a singular KKT matrix).
+    Cold start (``warm`` False): λ₀ is :func:`fusion_start`'s point, kept if f(λ₀) ≤ f(uniform) (else the
+    uniform λ), and B₀ is the diagonal surrogate's Hessian there (:func:`_surrogate`: no d×d product). Warm
+    start: λ₀ as given, B₀ the exact Hessian (2k d×d products; near the optimum this is Newton's first step).
+    Then BFGS updates B ← B − B s sᵀ B / sᵀBs + y yᵀ / sᵀy (s = λ₊ − λ, y = g₊ − g; skipped when
+    sᵀy ≤ 1e-12 sᵀBs). Each step costs one first-order evaluation (factor, L⁻¹, P, P², g ≈ 3 d×d products)
+    instead of Newton's 2k + 3. After a backtracked step, a step that gives no descent or f no resolvable
+    decrease, or 20 quasi-Newton steps, the iteration continues as exact Newton (:func:`fusion_newton`'s
+    steps), so it is never less robust than that. status: as :func:`fusion_newton` (0 done, 1 S(λ₀) not PD,
+    2 a singular KKT matrix).
     """
     k = S.shape[0]
     lam = lam0.copy()
     value, g, gap, P, ok = _first_order(S, lam, objective)
+    if (
+        not warm
+    ):  # the surrogate's optimum only if it beats the uniform λ (it may sit on a near-singular face)
+        uniform = np.full(k, 1.0 / k)
+        v_u, pd_u = _value_rows(S, uniform, objective)
+        if pd_u and (not ok or (v_u < value if objective == TRACE_COV else v_u > value)):
+            lam = uniform
+            value, g, gap, P, ok = _first_order(S, lam, objective)
     if not ok:
         return lam, 0, 0.0, 0.0, 1
-    exact = exact_start and not gap <= gap_tol * max(1.0, abs(value))
-    if exact:
+    newton = False  # exact Newton steps from here on
+    if warm and not gap <= gap_tol * max(1.0, abs(value)):
         B = _exact_hessian(S, P, objective)
     else:
         B = _surrogate(_diagonals(S), lam, objective)[2]
-    since_exact = 0
     iterations = 0
     while True:
         if gap <= gap_tol * max(1.0, abs(value)) or iterations >= max_iter:
             break
-        if since_exact >= _QN_EXACT_EVERY and not exact:
+        if not newton and iterations >= _QN_MAX_STEPS:
+            newton = True
             B = _exact_hessian(S, P, objective)
-            exact = True
-            since_exact = 0
         f = value if objective == TRACE_COV else -value
         trB = 0.0
         gl = 0.0
@@ -968,11 +1004,10 @@ def fusion_quasi_newton(
         for j in range(k):
             slope += g_c[j] * step[j]
         if not slope < 0.0:
-            if exact:
+            if newton:
                 break
-            B = _exact_hessian(S, P, objective)  # a worn model: retry with the exact Hessian
-            exact = True
-            since_exact = 0
+            newton = True  # a worn model: retry with the exact Hessian
+            B = _exact_hessian(S, P, objective)
             continue
         allowance = _ROUNDOFF * max(1.0, abs(f))
         accepted = False
@@ -1000,6 +1035,10 @@ def fusion_quasi_newton(
             if not pd:
                 break
         if not accepted:  # f flat at round-off along the step: judge by the gap (full step, then halved)
+            if not newton and -slope > allowance:  # not round-off: the model is poor; Newton from here
+                newton = True
+                B = _exact_hessian(S, P, objective)
+                continue
             t = 1.0
             for _ in range(_GAP_HALVINGS):
                 trial = _simplex_point(lam, t, step)
@@ -1009,16 +1048,20 @@ def fusion_quasi_newton(
                     break
                 t *= 0.5
             if not accepted:
-                break
+                if newton:
+                    break
+                newton = True
+                B = _exact_hessian(S, P, objective)
+                continue
         s = trial - lam
         y = g_n - g
         lam, value, g, gap, P = trial, value_n, g_n, gap_n, P_n
         iterations += 1
-        since_exact += 1
-        if backtracked:  # the model overshot: the exact Hessian at the new point
+        newton = newton or backtracked
+        if gap <= gap_tol * max(1.0, abs(value)):
+            break
+        if newton:  # the exact Hessian at the new point
             B = _exact_hessian(S, P, objective)
-            exact = True
-            since_exact = 0
             continue
         Bs = np.dot(B, s)
         sBs = 0.0
@@ -1030,7 +1073,6 @@ def fusion_quasi_newton(
             for j in range(k):
                 for m in range(k):
                     B[j, m] += y[j] * y[m] / sy - Bs[j] * Bs[m] / sBs
-            exact = False
     return lam, iterations, value, gap, 0
 
 

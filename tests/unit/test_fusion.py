@@ -543,6 +543,8 @@ def test_bench_runs_and_compares(tmp_path: Path) -> None:
         assert r["cvxpy_status"] == "ok" and r["cvxpy_solved"] == 2
         assert r["fast_median_ms"] == pytest.approx(1.0)  # the injected clock ticks 1 ms per call
         assert r["compiled_median_ms"] == pytest.approx(1.0) and r["compiled_ratio"] is not None
+        assert r["previous_median_ms"] == pytest.approx(1.0) and r["previous_speedup"] == pytest.approx(1.0)
+        assert 0 <= r["compiled_max_iterations"] <= 50 and 0 <= r["fast_max_iterations"] <= 50
         assert r["compiled_rel_diff_max"] <= 1e-12
         assert r["rel_diff_max"] is not None and r["rel_diff_max"] <= AGREE_RTOL
         assert r["cvxpy_median_ms"] is not None and r["ratio"] is not None
@@ -550,6 +552,7 @@ def test_bench_runs_and_compares(tmp_path: Path) -> None:
     table_out = io.StringIO()
     render_fusion_table(rows, Console(file=table_out, width=240))
     assert "fast median" in table_out.getvalue() and "trace_cov" in table_out.getvalue()
+    assert "previous / compiled" in table_out.getvalue()
 
 
 def test_bench_reports_timeouts_and_skips_larger_cells() -> None:

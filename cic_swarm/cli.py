@@ -915,7 +915,7 @@ def bench_fusion(
         rows = run_fusion_bench(
             d, k, problems, seed, time_budget, memory_budget, console, objective=objective.value
         )
-        console.print(render_fusion_table(rows, console))
+        render_fusion_table(rows, console)  # (prints the table to the console)
         return 0
 
     _guard(go)

@@ -245,3 +245,14 @@ def test_an_agent_that_loses_the_world_opens_a_fresh_session_and_joins_again(mon
     r = CliRunner().invoke(app, args)  # never reachable: gives up after RECONNECTS fresh sessions
     assert r.exit_code != 0 and len(opened) == agent_main.RECONNECTS + 1
     assert f"after {agent_main.RECONNECTS} fresh sessions" in " ".join(r.output.split())
+
+
+def test_bench_fusion_prints_its_table_once() -> None:
+    r = runner.invoke(
+        app,
+        ["bench", "fusion", "--dims", "4", "--neighbours", "2", "--problems", "1", "--time-budget", "60"],
+        terminal_width=300,
+    )
+    assert r.exit_code == 0, r.output
+    assert r.output.count("CO-DKF prior fusion (trace_cov)") == 1
+    assert "previous" in r.output and "quasi-Newton" in r.output

@@ -41,6 +41,7 @@ def blocks(d: int, k: int) -> str:
     lam = np.full(k, 1.0 / k)
     A = S.mean(axis=0)
     P = np.linalg.inv(A)
+    L = np.linalg.cholesky(A)
     parts = {
         "dgemm d×d": best(lambda: A @ A),
         "stacked (kd×d)·(d×d)": best(lambda: S.reshape(k * d, d) @ P),
@@ -50,6 +51,8 @@ def blocks(d: int, k: int) -> str:
         "new value (trial)": best(lambda: kernels._value_rows(S, lam, 0)),
         "exact Hessian from P": best(lambda: kernels._exact_hessian(S, P, 0)),
         "surrogate start": best(lambda: kernels.fusion_start(S, 0)),
+        "L⁻¹ column-wise (old)": best(lambda: kernels._lower_inverse(L)),
+        "L⁻¹ row-wise (new)": best(lambda: kernels._lower_inverse_rows(L)),
     }
     return "  ".join(f"{name} {1e6 * t:.0f}" for name, t in parts.items())
 

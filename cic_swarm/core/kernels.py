@@ -3,7 +3,10 @@
 Each kernel computes what one reference function computes (named in its docstring), in one compiled call with
 explicit loops instead of a chain of numpy calls on 10×10 arrays, whose cost is almost all per-call overhead.
 The reference functions stay the oracle: tests compare every kernel to them (to 1e-12 relative) on random states.
-The sums run in a different order than numpy's, so results agree to round-off, not bit for bit.
+The sums run in a different order than numpy's, so results agree to round-off, not bit for bit. One kernel is a
+different method, not a transcription: :func:`fusion_quasi_newton` (the fusion by quasi-Newton from
+:func:`fusion_start`'s surrogate optimum) is compared on what it returns — the optimum (f within 1e-9 of the
+reference Newton solver's) and the exact Frank–Wolfe gap at its λ (tests/unit/test_fusion_quasi_newton.py).
 
 The herd is passed packed (see :class:`cic_swarm.core.backend.PackedHerd`): per evader a model code
 (:data:`INVERSE`, :data:`EXPONENTIAL`) and its parameters θ, β, τ², σ² (unused ones ignored), the saturation

@@ -137,14 +137,15 @@ def _as_stack(S_stack: ArrayLike) -> Array:
     if not np.all(np.isfinite(S)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(S.reshape(k, -1)), axis=1))[0])
         raise FusionError(f"S_stack[{bad}] has a non-finite entry (S_stack shape {S.shape})")
-    for j in range(k):
-        scale = float(np.max(np.abs(S[j])))
-        asym = float(np.max(np.abs(S[j] - S[j].T)))
-        if asym > SYMMETRY_RTOL * scale:
-            raise FusionError(
-                f"S_stack[{j}] is not symmetric: max |S - S^T| = {asym:.3g} > {SYMMETRY_RTOL:g} * max |S| "
-                f"= {SYMMETRY_RTOL * scale:.3g} (S_stack shape {S.shape})"
-            )
+    # per prior, max |S_j| and max |S_j − S_jᵀ| (one pass over the stack each, not 4k numpy calls)
+    scales = np.abs(S).max(axis=(1, 2))
+    asyms = np.abs(S - S.transpose(0, 2, 1)).max(axis=(1, 2))
+    for j in np.flatnonzero(asyms > SYMMETRY_RTOL * scales)[:1].tolist():
+        scale, asym = float(scales[j]), float(asyms[j])
+        raise FusionError(
+            f"S_stack[{j}] is not symmetric: max |S - S^T| = {asym:.3g} > {SYMMETRY_RTOL:g} * max |S| "
+            f"= {SYMMETRY_RTOL * scale:.3g} (S_stack shape {S.shape})"
+        )
     S = 0.5 * (S + S.transpose(0, 2, 1))
     for j in range(k):
         if _cholesky(S[j]) is None:

@@ -43,6 +43,7 @@ def blocks(d: int, k: int) -> str:
     P = np.linalg.inv(A)
     L = np.linalg.cholesky(A)
     parts = {
+        "input validation (fusion._as_stack)": best(lambda: fusion._as_stack(S)),
         "dgemm d×d": best(lambda: A @ A),
         "stacked (kd×d)·(d×d)": best(lambda: S.reshape(k * d, d) @ P),
         "old derivatives (f, g, H)": best(lambda: kernels.fusion_derivatives(S, lam, 0)),

@@ -3,7 +3,10 @@
 Each kernel computes what one reference function computes (named in its docstring), in one compiled call with
 explicit loops instead of a chain of numpy calls on 10×10 arrays, whose cost is almost all per-call overhead.
 The reference functions stay the oracle: tests compare every kernel to them (to 1e-12 relative) on random states.
-The sums run in a different order than numpy's, so results agree to round-off, not bit for bit.
+The sums run in a different order than numpy's, so results agree to round-off, not bit for bit. One kernel is a
+different method, not a transcription: :func:`fusion_quasi_newton` (the fusion by quasi-Newton from
+:func:`fusion_start`'s surrogate optimum) is compared on what it returns — the optimum (f within 1e-9 of the
+reference Newton solver's) and the exact Frank–Wolfe gap at its λ (tests/unit/test_fusion_quasi_newton.py).
 
 The herd is passed packed (see :class:`cic_swarm.core.backend.PackedHerd`): per evader a model code
 (:data:`INVERSE`, :data:`EXPONENTIAL`) and its parameters θ, β, τ², σ² (unused ones ignored), the saturation
@@ -707,6 +710,372 @@ def fusion_newton(
             break
         lam, value, g, H, gap = trial, value_n, g_n, H_n, gap_n
         iterations += 1
+    return lam, iterations, value, gap, 0
+
+
+@_jit
+def _lower_inverse_rows(L: np.ndarray) -> np.ndarray:
+    """L⁻¹ of a lower-triangular L (d, d) by forward substitution, row by row (what LAPACK trtri computes).
+
+    X[r, :r] = −(Σ_{m<r} L[r, m] X[m, :r]) / L[r, r]: the inner loop is an axpy along a row (contiguous,
+    vectorised), ≈ 4× faster at d = 110 than :func:`_lower_inverse`'s column-wise dot products.
+    """
+    d = L.shape[0]
+    X = np.zeros((d, d))
+    for r in range(d):
+        for m in range(r):
+            a = L[r, m]
+            if a != 0.0:
+                for c in range(m + 1):
+                    X[r, c] -= a * X[m, c]
+        inv = 1.0 / L[r, r]
+        for c in range(r):
+            X[r, c] *= inv
+        X[r, r] = inv
+    return X
+
+
+@_jit
+def _gram_lower(X: np.ndarray) -> np.ndarray:
+    """XᵀX (d, d) of a lower-triangular X, exactly symmetric: P[a, b] = Σ_{r ≥ a ≥ b} X[r, a] X[r, b] on the
+    lower triangle (d³/6 multiply-adds, rows contiguous), mirrored — ≈ 25 % faster at d = 110 than a dense
+    gemm followed by the symmetrisation."""
+    d = X.shape[0]
+    P = np.zeros((d, d))
+    for r in range(d):
+        for a in range(r + 1):
+            xa = X[r, a]
+            if xa != 0.0:
+                for b in range(a + 1):
+                    P[a, b] += xa * X[r, b]
+    for a in range(d):
+        for b in range(a):
+            P[b, a] = P[a, b]
+    return P
+
+
+@_jit
+def _hessian(S: np.ndarray, P: np.ndarray, W: np.ndarray, objective: int) -> np.ndarray:
+    """The exact Hessian (k, k) of the minimised f at P = S(λ)⁻¹ (W = P² for ``trace_cov``, unused otherwise):
+    trace_cov H_jm = 2 Tr(P S_j P S_m P), logdet H_jm = Tr(P S_j P S_m) — two (resp. one) stacked products
+    (k d, d)·(d, d), the arithmetic of :func:`_fusion_derivatives`."""
+    k, d, _ = S.shape
+    G = np.dot(S.reshape(k * d, d), P).reshape(k, d, d)  # S_j P = (P S_j)ᵀ
+    Gt = np.empty((k, d, d))
+    for m in range(k):
+        Gt[m] = G[m].T
+    if objective == TRACE_COV:
+        C = np.dot(S.reshape(k * d, d), W).reshape(k, d * d)  # C_j = S_j P²
+        Hm = 2.0 * np.dot(C, Gt.reshape(k, d * d).T)
+    else:
+        Hm = np.dot(Gt.reshape(k, d * d), G.reshape(k, d * d).T)
+    H = np.empty((k, k))
+    for j in range(k):
+        for m in range(k):
+            H[j, m] = 0.5 * (Hm[j, m] + Hm[m, j])
+    return H
+
+
+@_jit
+def _exact_hessian(S: np.ndarray, P: np.ndarray, objective: int) -> np.ndarray:
+    """:func:`_hessian` at P = S(λ)⁻¹ (forms P² for ``trace_cov``)."""
+    if objective == TRACE_COV:
+        return _hessian(S, P, np.dot(P, P), objective)
+    return _hessian(S, P, P, objective)
+
+
+@_jit
+def _first_order(
+    S: np.ndarray, lam: np.ndarray, objective: int
+) -> tuple[float, np.ndarray, float, np.ndarray, bool]:
+    """(f, g, gap, P, PD): :func:`cic_swarm.core.fusion._first_order` — the natural f, the gradient of the
+    minimised f, the Frank–Wolfe gap and P = S(λ)⁻¹ = L⁻ᵀ L⁻¹:
+    trace_cov g_j = −⟨S_j, P²⟩;  logdet g_j = −⟨S_j, P⟩;  gap = gᵀλ − min_j g_j."""
+    k, d, _ = S.shape
+    _, L, ok = _fused_cholesky(S, lam)
+    if not ok:
+        return 0.0, np.zeros(k), 0.0, L, False
+    P = _gram_lower(_lower_inverse_rows(L))  # P = L⁻ᵀ L⁻¹
+    value = 0.0
+    if objective == TRACE_COV:
+        W = np.dot(P, P)
+        for a in range(d):
+            value += P[a, a]
+    else:
+        W = P
+        for a in range(d):
+            value += math.log(L[a, a])
+        value *= 2.0
+    g = -np.dot(S.reshape(k, d * d), W.reshape(d * d))
+    gl = 0.0
+    gmin = math.inf
+    for j in range(k):
+        gl += g[j] * lam[j]
+        gmin = min(gmin, g[j])
+    return value, g, max(0.0, gl - gmin), P, True
+
+
+@_jit
+def _value_rows(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, bool]:
+    """(f, PD): :func:`_fusion_value` with :func:`_lower_inverse_rows` (Tr S⁻¹ = ‖L⁻¹‖_F², log det S)."""
+    _, L, ok = _fused_cholesky(S, lam)
+    if not ok:
+        return 0.0, False
+    d = L.shape[0]
+    v = 0.0
+    if objective == LOGDET:
+        for a in range(d):
+            v += math.log(L[a, a])
+        return 2.0 * v, True
+    X = _lower_inverse_rows(L)
+    for a in range(d):
+        for b in range(a + 1):
+            v += X[a, b] * X[a, b]
+    return v, True
+
+
+@_jit
+def _surrogate(D: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float, np.ndarray, np.ndarray]:
+    """The diagonal surrogate of the minimised f (each S_j replaced by its diagonal D_j (k, d)) at λ:
+    s = Σ_j λ_j D_j;  trace_cov f̃ = Σ_a 1/s_a, g̃_j = −Σ_a D_ja/s_a², H̃_jm = 2 Σ_a D_ja D_ma/s_a³;
+    logdet f̃ = −Σ_a log s_a, g̃_j = −Σ_a D_ja/s_a, H̃_jm = Σ_a D_ja D_ma/s_a². Exact when every S_j is
+    diagonal; O(k² d), no d×d product."""
+    k, d = D.shape
+    s = np.dot(lam, D)
+    f = 0.0
+    w1 = np.empty(d)
+    w2 = np.empty(d)
+    for a in range(d):
+        if objective == TRACE_COV:
+            f += 1.0 / s[a]
+            w1[a] = 1.0 / (s[a] * s[a])
+            w2[a] = 2.0 / (s[a] * s[a] * s[a])
+        else:
+            f -= math.log(s[a])
+            w1[a] = 1.0 / s[a]
+            w2[a] = 1.0 / (s[a] * s[a])
+    g = np.empty(k)
+    H = np.empty((k, k))
+    for j in range(k):
+        t = 0.0
+        for a in range(d):
+            t += D[j, a] * w1[a]
+        g[j] = -t
+        for m in range(j + 1):
+            t = 0.0
+            for a in range(d):
+                t += D[j, a] * D[m, a] * w2[a]
+            H[j, m] = t
+            H[m, j] = t
+    return f, g, H
+
+
+_SURROGATE_ITER = 30
+
+
+@_jit
+def _diagonals(S: np.ndarray) -> np.ndarray:
+    """D (k, d): the diagonal of every S_j."""
+    k, d, _ = S.shape
+    D = np.empty((k, d))
+    for j in range(k):
+        for a in range(d):
+            D[j, a] = S[j, a, a]
+    return D
+
+
+@_kernel(_W1(_R3, nt.int64))
+def fusion_start(S: np.ndarray, objective: int) -> np.ndarray:
+    """A cold start λ₀ (k,) for :func:`fusion_quasi_newton`: the minimiser over the simplex of the diagonal
+    surrogate (:func:`_surrogate`), by damped Newton with the active-set QP from the uniform λ (at most 30
+    steps, O(k² d) each). Any λ on the simplex is a valid start; this one is typically 10–30× closer in f
+    to the optimum than the uniform λ on CIC-like problems, which saves two to four quasi-Newton steps."""
+    k = S.shape[0]
+    D = _diagonals(S)
+    lam = np.full(k, 1.0 / k)
+    for _ in range(_SURROGATE_ITER):
+        f, g, H = _surrogate(D, lam, objective)
+        gl = 0.0
+        gmin = math.inf
+        trH = 0.0
+        for j in range(k):
+            gl += g[j] * lam[j]
+            gmin = min(gmin, g[j])
+            trH += H[j, j]
+        if gl - gmin <= 1e-12 * max(1.0, abs(f)):
+            break
+        Hmu = H.copy()
+        for j in range(k):
+            Hmu[j, j] += 1e-12 * max(trH / k, 2.2250738585072014e-308)
+        step, ok = _simplex_qp(Hmu, g - gl, lam)
+        if not ok:
+            break
+        slope = 0.0
+        for j in range(k):
+            slope += (g[j] - gl) * step[j]
+        if not slope < 0.0:
+            break
+        t = 1.0
+        moved = False
+        while -t * slope > _ROUNDOFF * max(1.0, abs(f)):
+            trial = _simplex_point(lam, t, step)
+            if _surrogate(D, trial, objective)[0] <= f + _ARMIJO * t * slope:
+                lam = trial
+                moved = True
+                break
+            t *= 0.5
+        if not moved:  # the decrease is below f's resolution: take the full step if it lowers the gap
+            trial = _simplex_point(lam, 1.0, step)
+            g_t = _surrogate(D, trial, objective)[1]
+            gl_t = 0.0
+            gmin_t = math.inf
+            for j in range(k):
+                gl_t += g_t[j] * trial[j]
+                gmin_t = min(gmin_t, g_t[j])
+            if not gl_t - gmin_t < gl - gmin:
+                break
+            lam = trial
+    return lam
+
+
+_QN_MAX_STEPS = 20
+"""Quasi-Newton steps after which the iteration goes on with exact Newton steps (a safety net: CIC-like
+problems take 3–10; generic ill-conditioned ones can converge only linearly under BFGS)."""
+
+
+@_kernel(
+    _Tuple((_W1, nt.int64, nt.float64, nt.float64, nt.int64))(
+        _R3, nt.int64, _R1, nt.float64, nt.int64, nt.boolean
+    )
+)
+def fusion_quasi_newton(
+    S: np.ndarray, objective: int, lam0: np.ndarray, gap_tol: float, max_iter: int, warm: bool
+) -> tuple[np.ndarray, int, float, float, int]:
+    """(λ, iterations, f, gap, status): the fusion program of :func:`cic_swarm.core.fusion._newton` solved by
+    a quasi-Newton method on the simplex — the same QP step, Armijo search, round-off fallback and stop on the
+    exact Frank–Wolfe gap, but the model Hessian B is not the exact one at every step.
+
+    Cold start (``warm`` False): λ₀ is :func:`fusion_start`'s point, kept if f(λ₀) ≤ f(uniform) (else the
+    uniform λ), and B₀ is the diagonal surrogate's Hessian there (:func:`_surrogate`: no d×d product). Warm
+    start: λ₀ as given, B₀ the exact Hessian (2k d×d products; near the optimum this is Newton's first step).
+    Then BFGS updates B ← B − B s sᵀ B / sᵀBs + y yᵀ / sᵀy (s = λ₊ − λ, y = g₊ − g; skipped when
+    sᵀy ≤ 1e-12 sᵀBs). Each step costs one first-order evaluation (factor, L⁻¹, P, P², g ≈ 3 d×d products)
+    instead of Newton's 2k + 3. After a backtracked step, a step that gives no descent or f no resolvable
+    decrease, or 20 quasi-Newton steps, the iteration continues as exact Newton (:func:`fusion_newton`'s
+    steps), so it is never less robust than that. status: as :func:`fusion_newton` (0 done, 1 S(λ₀) not PD,
+    2 a singular KKT matrix).
+    """
+    k = S.shape[0]
+    lam = lam0.copy()
+    value, g, gap, P, ok = _first_order(S, lam, objective)
+    if (
+        not warm
+    ):  # the surrogate's optimum only if it beats the uniform λ (it may sit on a near-singular face)
+        uniform = np.full(k, 1.0 / k)
+        v_u, pd_u = _value_rows(S, uniform, objective)
+        if pd_u and (not ok or (v_u < value if objective == TRACE_COV else v_u > value)):
+            lam = uniform
+            value, g, gap, P, ok = _first_order(S, lam, objective)
+    if not ok:
+        return lam, 0, 0.0, 0.0, 1
+    newton = False  # exact Newton steps from here on
+    if warm and not gap <= gap_tol * max(1.0, abs(value)):
+        B = _exact_hessian(S, P, objective)
+    else:
+        B = _surrogate(_diagonals(S), lam, objective)[2]
+    iterations = 0
+    while True:
+        if gap <= gap_tol * max(1.0, abs(value)) or iterations >= max_iter:
+            break
+        if not newton and iterations >= _QN_MAX_STEPS:
+            newton = True
+            B = _exact_hessian(S, P, objective)
+        f = value if objective == TRACE_COV else -value
+        trB = 0.0
+        gl = 0.0
+        for j in range(k):
+            trB += B[j, j]
+            gl += g[j] * lam[j]
+        Bmu = B.copy()
+        for j in range(k):
+            Bmu[j, j] += 1e-12 * max(trB / k, 2.2250738585072014e-308)
+        g_c = g - gl
+        step, qp_ok = _simplex_qp(Bmu, g_c, lam)
+        if not qp_ok:
+            return lam, iterations, value, gap, 2
+        slope = 0.0
+        for j in range(k):
+            slope += g_c[j] * step[j]
+        if not slope < 0.0:
+            if newton:
+                break
+            newton = True  # a worn model: retry with the exact Hessian
+            B = _exact_hessian(S, P, objective)
+            continue
+        allowance = _ROUNDOFF * max(1.0, abs(f))
+        accepted = False
+        have_first = False
+        backtracked = False
+        trial = lam
+        value_n, g_n, gap_n, P_n = value, g, gap, P
+        t = 1.0
+        while -t * slope > allowance:  # Armijo backtracking; the full step gets its first order at once
+            trial = _simplex_point(lam, t, step)
+            if t == 1.0:
+                value_n, g_n, gap_n, P_n, pd = _first_order(S, trial, objective)
+                have_first = pd
+                v = value_n
+            else:
+                v, pd = _value_rows(S, trial, objective)
+            f_trial = (v if objective == TRACE_COV else -v) if pd else math.inf
+            if f_trial <= f + _ARMIJO * t * slope + allowance:
+                accepted = True
+                backtracked = t < 1.0
+                break
+            t *= 0.5
+        if accepted and not have_first:
+            value_n, g_n, gap_n, P_n, pd = _first_order(S, trial, objective)
+            if not pd:
+                break
+        if not accepted:  # f flat at round-off along the step: judge by the gap (full step, then halved)
+            if not newton and -slope > allowance:  # not round-off: the model is poor; Newton from here
+                newton = True
+                B = _exact_hessian(S, P, objective)
+                continue
+            t = 1.0
+            for _ in range(_GAP_HALVINGS):
+                trial = _simplex_point(lam, t, step)
+                value_n, g_n, gap_n, P_n, pd = _first_order(S, trial, objective)
+                if pd and gap_n < gap:
+                    accepted = True
+                    break
+                t *= 0.5
+            if not accepted:
+                if newton:
+                    break
+                newton = True
+                B = _exact_hessian(S, P, objective)
+                continue
+        s = trial - lam
+        y = g_n - g
+        lam, value, g, gap, P = trial, value_n, g_n, gap_n, P_n
+        iterations += 1
+        newton = newton or backtracked
+        if gap <= gap_tol * max(1.0, abs(value)):
+            break
+        if newton:  # the exact Hessian at the new point
+            B = _exact_hessian(S, P, objective)
+            continue
+        Bs = np.dot(B, s)
+        sBs = 0.0
+        sy = 0.0
+        for j in range(k):
+            sBs += s[j] * Bs[j]
+            sy += s[j] * y[j]
+        if sBs > 0.0 and sy > 1e-12 * sBs:
+            for j in range(k):
+                for m in range(k):
+                    B[j, m] += y[j] * y[m] / sy - Bs[j] * Bs[m] / sBs
     return lam, iterations, value, gap, 0
 
 

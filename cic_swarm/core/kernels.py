@@ -1346,9 +1346,11 @@ def _simplex_projection(x: np.ndarray) -> np.ndarray:
 def _round_weights(
     S: np.ndarray, objective: int, w_start: np.ndarray, warm: bool, gap_tol: float, max_iter: int, rtol: float
 ) -> tuple[np.ndarray, float, float, int, int]:
-    """(λ, f, gap, iterations, status) of :func:`cic_swarm.core.fusion._solve_fast` with the compiled Newton
-    iteration: identical priors share their group's weight; status 0 ok, else the caller runs the reference
-    (1: S(λ₀) not positive definite, 2: a singular KKT matrix, 3: S(λ) at the returned λ not PD)."""
+    """(λ, f, gap, iterations, status) of :func:`cic_swarm.core.fusion._solve_fast` with the compiled core's
+    iteration (:func:`fusion_quasi_newton` from the warm start, else from :func:`fusion_start`'s cold start,
+    as ``FastCore.newton`` runs it): identical priors share their group's weight; status 0 ok, else the
+    caller runs the reference (1: S(λ₀) not positive definite, 2: a singular KKT matrix, 3: S(λ) at the
+    returned λ not PD)."""
     k = S.shape[0]
     label = identical_groups(S, rtol)
     m = 0
@@ -1366,9 +1368,9 @@ def _round_weights(
         for j in range(k):
             count[label[j]] += 1.0
             w0[label[j]] += w_start[j]
-        w0 = _simplex_projection(w0) if warm else np.full(m, 1.0 / m)
         R = np.ascontiguousarray(S[reps])
-        w, iterations, value, gap, status = fusion_newton(R, objective, w0, gap_tol, max_iter)
+        w0 = _simplex_projection(w0) if warm else fusion_start(R, objective)
+        w, iterations, value, gap, status = fusion_quasi_newton(R, objective, w0, gap_tol, max_iter, warm)
         if status != 0:
             return w, 0.0, 0.0, 0, status
         if m == k:

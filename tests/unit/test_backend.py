@@ -351,11 +351,13 @@ def test_the_fused_round_equals_the_reference_round(
         ids = [int(v) for v in np.random.default_rng(seed).permutation(k) + 3]
     lam0 = np.random.default_rng(seed + 1).dirichlet(np.ones(k)) if warm else None
     got = FAST.codkf_update(pairs, objective, "fast", lam0, ids, validate=False)
-    for kern in (FAST.newton, None):  # type: ignore[attr-defined]
+    # the same iteration as the compiled fusion (to round-off), and the numpy reference's Newton (another
+    # method stopping on the same 1e-10 gap: λ, and what follows from it, agree to ≈ 1e-10)
+    for kern, rtol in ((FAST.newton, RTOL), (None, 1e-9)):  # type: ignore[attr-defined]
         want = kalman.codkf_update(pairs, objective, "fast", lam0, ids, validate=False, kernels=kern)
         assert close(got[0], want[0], rtol=1e-9) and close(got[1], want[1], rtol=1e-9)
         assert np.abs(got[2].lam - want[2].lam).max() <= 1e-9
-        assert close(got[2].S, want[2].S) and close(got[2].s, want[2].s)
+        assert close(got[2].S, want[2].S, rtol) and close(got[2].s, want[2].s, rtol)
         assert got[2].objective == pytest.approx(want[2].objective, rel=1e-9)
         assert got[2].support == want[2].support and got[2].solver == "fast"
         assert got[2].gap <= 1e-10 * max(1.0, abs(got[2].objective)) or got[2].gap <= 2 * want[2].gap + 1e-15

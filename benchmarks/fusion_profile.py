@@ -64,19 +64,19 @@ def solves(d: int, k: int, core: FastCore) -> str:
     cells = []
     for S in random_fusion_problems(0, d, k, 3):
         prev = fusion.solve_fast(S, "trace_cov", kernels=core.newton_previous)
-        new = fusion.solve_fast(S, "trace_cov", kernels=core.newton)
+        new = fusion.solve_fast(S, "trace_cov", kernels=core.quasi_newton)
         t_prev = best(lambda S=S: fusion.solve_fast(S, "trace_cov", kernels=core.newton_previous), 9)
-        t_new = best(lambda S=S: fusion.solve_fast(S, "trace_cov", kernels=core.newton), 9)
+        t_new = best(lambda S=S: fusion.solve_fast(S, "trace_cov", kernels=core.quasi_newton), 9)
         S_next = S * (1.0 + 1e-3 * rng.standard_normal((k, 1, 1)))
         lam0 = new.lam.copy()
         wp = fusion.solve_fast(S_next, "trace_cov", lam0=lam0, kernels=core.newton_previous)
-        wn = fusion.solve_fast(S_next, "trace_cov", lam0=lam0, kernels=core.newton)
+        wn = fusion.solve_fast(S_next, "trace_cov", lam0=lam0, kernels=core.quasi_newton)
         tw_prev = best(
             lambda S=S_next, w=lam0: fusion.solve_fast(S, "trace_cov", lam0=w, kernels=core.newton_previous),
             9,
         )
         tw_new = best(
-            lambda S=S_next, w=lam0: fusion.solve_fast(S, "trace_cov", lam0=w, kernels=core.newton), 9
+            lambda S=S_next, w=lam0: fusion.solve_fast(S, "trace_cov", lam0=w, kernels=core.quasi_newton), 9
         )
         rel = abs(new.objective - prev.objective) / abs(prev.objective)
         cells.append(

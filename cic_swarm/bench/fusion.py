@@ -47,8 +47,9 @@ class FusionBenchRow(TypedDict):
     fast_median_ms: float
     """the fast solver on the numpy reference evaluations (the oracle)."""
     compiled_median_ms: float
-    """the compiled core's solver (``FastCore.newton``: quasi-Newton from the diagonal surrogate's optimum),
-    timed alternately with the others."""
+    """the compiled quasi-Newton solver (``FastCore.quasi_newton``, from the diagonal surrogate's optimum; the
+    runs' ``FastCore.newton`` uses it from ``kernels.QUASI_NEWTON_MIN_DIM`` = 48 on and the previous solver
+    below), timed alternately with the others."""
     previous_median_ms: float
     """the previous compiled solver (``FastCore.newton_previous``: exact Newton from the uniform λ)."""
     compiled_speedup: float
@@ -377,7 +378,7 @@ def run_fusion_bench(
                     res_p = solve_fast(S, objective, kernels=compiled.newton_previous)
                     times_p.append(clock() - t0)
                     t0 = clock()
-                    res_c = solve_fast(S, objective, kernels=compiled.newton)
+                    res_c = solve_fast(S, objective, kernels=compiled.quasi_newton)
                     times_c.append(clock() - t0)
                 f_fast.append(res.objective)
                 gaps.append(max(res.gap, res_p.gap, res_c.gap))

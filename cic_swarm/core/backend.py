@@ -309,11 +309,23 @@ class FastCore:
             self.fusion_value,
             self.identical_groups,
             self.fusion_derivatives,
+            self.fusion_iteration,
+            self.fusion_cold_start,
+        )
+        """The fusion's evaluations, compiled, as the runs use them: exact Newton from the uniform λ below
+        :data:`cic_swarm.core.kernels.QUASI_NEWTON_MIN_DIM`, quasi-Newton from the diagonal surrogate's optimum
+        from there on (``trace_info`` has a closed form and needs none)."""
+        self.quasi_newton = fusion.NewtonKernels(
+            self.simplex_qp,
+            self.fusion_derivatives,
+            self.fusion_value,
+            self.identical_groups,
+            self.fusion_derivatives,
             self.fusion_quasi_newton,
             self.fusion_start,
         )
-        """The fusion's evaluations, compiled: the quasi-Newton iteration from the diagonal surrogate's
-        optimum (``trace_info`` has a closed form and needs none)."""
+        """The quasi-Newton iteration at every dimension (what :attr:`newton` uses from
+        ``QUASI_NEWTON_MIN_DIM`` on)."""
         self.newton_previous = fusion.NewtonKernels(
             self.simplex_qp,
             self.fusion_derivatives,
@@ -539,6 +551,22 @@ class FastCore:
             bool(warm),
         )
         return None if status != 0 else (lam, int(iterations), float(value), float(gap))
+
+    def fusion_iteration(
+        self, S: Array, objective: str, lam0: Array, gap_tol: float, max_iter: int, warm: bool = False
+    ) -> tuple[Array, int, float, float] | None:
+        """The runs' iteration: :meth:`fusion_newton` below ``QUASI_NEWTON_MIN_DIM``, else
+        :meth:`fusion_quasi_newton`."""
+        if S.shape[1] < self._k.QUASI_NEWTON_MIN_DIM:
+            return self.fusion_newton(S, objective, lam0, gap_tol, max_iter, warm)
+        return self.fusion_quasi_newton(S, objective, lam0, gap_tol, max_iter, warm)
+
+    def fusion_cold_start(self, S: Array, objective: str) -> Array:
+        """The runs' cold start: the uniform λ below ``QUASI_NEWTON_MIN_DIM`` (the reference's), else
+        :meth:`fusion_start`."""
+        if S.shape[1] < self._k.QUASI_NEWTON_MIN_DIM:
+            return np.full(S.shape[0], 1.0 / S.shape[0])
+        return self.fusion_start(S, objective)
 
     def fusion_start(self, S: Array, objective: str) -> Array:
         """The cold start λ₀: the diagonal surrogate's optimum (:func:`cic_swarm.core.kernels.fusion_start`)."""

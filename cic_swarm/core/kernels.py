@@ -1327,6 +1327,14 @@ def _lower_solve_t(L: np.ndarray, b: np.ndarray) -> np.ndarray:
     return x
 
 
+QUASI_NEWTON_MIN_DIM = 48
+"""The state dimension from which the compiled fusion iterates by quasi-Newton (:func:`fusion_quasi_newton`).
+Below it, exact Newton (:func:`fusion_newton`, the numpy reference's method): there a Hessian is cheap (d = 20:
+quasi-Newton was only 1.0–1.2× faster) and Newton's quadratic convergence ends where the reference's does,
+so the compiled runs stay within round-off of the reference's (a whole CIC 5×5 ``sim``: 9e-13 with Newton,
+1e-8 with quasi-Newton, which stops elsewhere within the same 1e-10 gap and the herd amplifies it)."""
+
+
 @_jit
 def _simplex_projection(x: np.ndarray) -> np.ndarray:
     """:func:`cic_swarm.core.fusion._project_simplex` (sort-based Euclidean projection onto the simplex)."""
@@ -1347,8 +1355,9 @@ def _round_weights(
     S: np.ndarray, objective: int, w_start: np.ndarray, warm: bool, gap_tol: float, max_iter: int, rtol: float
 ) -> tuple[np.ndarray, float, float, int, int]:
     """(λ, f, gap, iterations, status) of :func:`cic_swarm.core.fusion._solve_fast` with the compiled core's
-    iteration (:func:`fusion_quasi_newton` from the warm start, else from :func:`fusion_start`'s cold start,
-    as ``FastCore.newton`` runs it): identical priors share their group's weight; status 0 ok, else the
+    iteration as ``FastCore.newton`` runs it (below :data:`QUASI_NEWTON_MIN_DIM`: :func:`fusion_newton` from
+    the warm start or the uniform λ; else :func:`fusion_quasi_newton` from the warm start or from
+    :func:`fusion_start`'s cold start): identical priors share their group's weight; status 0 ok, else the
     caller runs the reference (1: S(λ₀) not positive definite, 2: a singular KKT matrix, 3: S(λ) at the
     returned λ not PD)."""
     k = S.shape[0]
@@ -1369,8 +1378,12 @@ def _round_weights(
             count[label[j]] += 1.0
             w0[label[j]] += w_start[j]
         R = np.ascontiguousarray(S[reps])
-        w0 = _simplex_projection(w0) if warm else fusion_start(R, objective)
-        w, iterations, value, gap, status = fusion_quasi_newton(R, objective, w0, gap_tol, max_iter, warm)
+        if S.shape[1] >= QUASI_NEWTON_MIN_DIM:
+            w0 = _simplex_projection(w0) if warm else fusion_start(R, objective)
+            w, iterations, value, gap, status = fusion_quasi_newton(R, objective, w0, gap_tol, max_iter, warm)
+        else:
+            w0 = _simplex_projection(w0) if warm else np.full(m, 1.0 / m)
+            w, iterations, value, gap, status = fusion_newton(R, objective, w0, gap_tol, max_iter)
         if status != 0:
             return w, 0.0, 0.0, 0, status
         if m == k:

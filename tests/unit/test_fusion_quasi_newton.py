@@ -1,5 +1,5 @@
-"""The compiled fusion's quasi-Newton path (kernels.fusion_quasi_newton from kernels.fusion_start, the default
-of FastCore.newton) against the numpy reference Newton solver (fusion.solve_fast, the oracle) and the previous
+"""The compiled fusion's quasi-Newton path (kernels.fusion_quasi_newton from kernels.fusion_start: FastCore.quasi_newton,
+and FastCore.newton from kernels.QUASI_NEWTON_MIN_DIM on) against the numpy reference Newton solver (fusion.solve_fast, the oracle) and the previous
 compiled Newton kernel: the same optimum (f within 1e-9 relative), the gap certified exactly at the returned λ,
 the same public behaviour (warm start, identical priors, k = 1, the stopping rule), and its building blocks
 against their numpy definitions."""
@@ -21,7 +21,7 @@ Array = NDArray[np.float64]
 
 FAST = core_backend("fast")
 assert isinstance(FAST, FastCore)
-NEW = FAST.newton
+NEW = FAST.quasi_newton
 PREVIOUS = FAST.newton_previous
 F_RTOL = 1e-9  # issue 13: the new path's objective within 1e-9 of the reference's
 GAP_TOL = 1e-10  # the solvers' default relative gap tolerance
@@ -242,3 +242,15 @@ def test_off_the_cone_first_order_and_value() -> None:
     S = np.stack([np.eye(2), np.eye(2)])
     assert not kernels._first_order(S, np.zeros(2), kernels.TRACE_COV)[4]
     assert not kernels._value_rows(S, np.zeros(2), kernels.LOGDET)[1]
+
+
+def test_the_runs_fusion_is_newton_below_the_quasi_newton_dimension_and_quasi_newton_from_it() -> None:
+    """FastCore.newton (what the runs use) is the previous exact Newton at d = 20 and the quasi-Newton
+    iteration at d = 110 — the same λ bit for bit as each, cold and warm."""
+    for d, same in ((20, PREVIOUS), (110, NEW)):
+        assert (d >= kernels.QUASI_NEWTON_MIN_DIM) == (same is NEW)
+        S = random_fusion_problems(5, d, 4, 1)[0]
+        for lam0 in (None, np.array([0.1, 0.2, 0.3, 0.4])):
+            got = fusion.solve_fast(S, "trace_cov", lam0=lam0, kernels=FAST.newton)
+            want = fusion.solve_fast(S, "trace_cov", lam0=lam0, kernels=same)
+            assert np.array_equal(got.lam, want.lam) and got.iterations == want.iterations

@@ -446,11 +446,12 @@ class FastCore:
         compiled call (:func:`cic_swarm.core.kernels.codkf_round`, the same steps as the reference with the
         compiled fusion); anything else, and any round that kernel hands back, by
         :func:`cic_swarm.core.kalman.codkf_update` with the compiled fusion (its checks and errors)."""
-        args = None if validate or solver != "fast" else _round_args(pairs, objective, lam0, ids)
-        if args is not None:
+        order = None if validate or solver != "fast" else _fusion_order(pairs, objective, ids)
+        args = None if order is None else _round_args(pairs, objective, lam0, order)
+        if order is not None and args is not None:
             out = _call(self._k.codkf_round, *args)
             if out[-1] == 0:
-                return _round_result(out, args[0].shape[0], ids)
+                return _round_result(out, order)
         return kalman.codkf_update(
             pairs, objective, solver, lam0, ids, validate=validate, kernels=self.newton
         )
@@ -595,11 +596,9 @@ _OBJECTIVE_CODES = {"trace_cov": 0, "logdet": 1, "trace_info": -1}
 _RoundArgs = tuple[Array, Array, Array, Array, int, Array, bool, float, int, float]
 
 
-def _round_args(
-    pairs: Sequence[InfoPair], objective: str, lam0: FloatArray | None, ids: Sequence[int] | None
-) -> _RoundArgs | None:
-    """The arguments of :func:`cic_swarm.core.kernels.codkf_round` (the priors in ascending ``ids``), or
-    None where the reference is to run (one pair, ``trace_info``, malformed ``ids``, ``lam0`` or dims)."""
+def _fusion_order(pairs: Sequence[InfoPair], objective: str, ids: Sequence[int] | None) -> list[int] | None:
+    """The pairs' indices in ascending ``ids`` (the fusion's order), or None where the reference is to run
+    (one pair, ``trace_info``, malformed ``ids`` or dims)."""
     k = len(pairs)
     if k < 2 or objective not in ("trace_cov", "logdet"):
         return None
@@ -611,6 +610,15 @@ def _round_args(
         if len(ids) != k or len(set(ids)) != k:
             return None
         order.sort(key=list(ids).__getitem__)
+    return order
+
+
+def _round_args(
+    pairs: Sequence[InfoPair], objective: str, lam0: FloatArray | None, order: list[int]
+) -> _RoundArgs | None:
+    """The arguments of :func:`cic_swarm.core.kernels.codkf_round` (the priors in the fusion's ``order``), or
+    None where the reference is to run (a malformed ``lam0``)."""
+    k = len(pairs)
     warm = lam0 is not None
     if lam0 is None:
         w = np.zeros(k)
@@ -634,15 +642,11 @@ def _round_args(
     )
 
 
-def _round_result(
-    out: tuple[Any, ...], k: int, ids: Sequence[int] | None
-) -> tuple[Array, Array, FusionResult]:
+def _round_result(out: tuple[Any, ...], order: list[int]) -> tuple[Array, Array, FusionResult]:
     """(x̂, P̂, fusion) from :func:`cic_swarm.core.kernels.codkf_round`'s output, λ back in the pairs' order."""
     x_hat, P_hat, lam_f, S_star, s_star, value, gap, iterations, _ = out
-    lam = lam_f
-    if ids is not None:
-        lam = np.empty(k)
-        lam[sorted(range(k), key=list(ids).__getitem__)] = lam_f
+    lam = np.empty(len(order))
+    lam[order] = lam_f
     for arr in (lam, S_star, s_star):
         arr.setflags(write=False)
     res = FusionResult(

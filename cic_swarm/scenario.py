@@ -175,8 +175,20 @@ class Scenario:
         )
 
     def core_backend(self) -> CoreBackend:
-        """The :class:`~cic_swarm.core.backend.CoreBackend` named by ``[core] backend``."""
-        return core_backend(self.core)
+        """The :class:`~cic_swarm.core.backend.CoreBackend` named by ``[core] backend``, with what this
+        scenario's runs call every step ready (the fast core's kernels compiled or loaded: on a fresh install,
+        the one-time compile happens here)."""
+        core = core_backend(self.core)
+        core.prepare(2 * (self.M + self.N), estimates=self.estimation is not None, stretch=self.fused_stretch)
+        return core
+
+    @property
+    def fused_stretch(self) -> bool:
+        """Whether an estimating herder plans a stretch of control steps in one call of the core
+        (:meth:`~cic_swarm.core.backend.CoreBackend.ic_plan`): IC on the individual evaders with the
+        known-input linearisation. Otherwise it commands and predicts step by step."""
+        e = self.estimation
+        return e is not None and e.linearisation == "known_input" and self.herd.control == "individual"
 
     def gains(self) -> ICGains:
         c = self.control

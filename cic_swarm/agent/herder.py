@@ -306,9 +306,10 @@ class HerderCore:
         """:meth:`plan` of an estimating IC herder as one call of the core (:meth:`CoreBackend.ic_plan`: the
         same steps, compiled), or None when the core has no such path (the steps then run one by one)."""
         ctl = self.controller
-        if self.est is None or self.cfg is None or self.cfg.linearisation != "known_input":
+        cfg = self.cfg
+        if self.est is None or cfg is None or not self.scenario.fused_stretch or steps < 1:
             return None
-        if not isinstance(ctl, IndividualIC) or steps < 1:
+        if not isinstance(ctl, IndividualIC):
             return None
         x_hat = self.est.split(self.M)[0]
         refs = [ctl.goal.outputs(x_hat, t if j == k else j * self.dt)[1:] for j in range(k, k + steps)]
@@ -322,7 +323,7 @@ class HerderCore:
             ff,
             self.i,
             self.dt,
-            self.cfg.Q,
+            cfg.Q,
             -1 if keep_at is None else keep_at - k,
         )
         out = self.core.ic_plan(ctl.model, ctl.gains, plan)

@@ -128,6 +128,13 @@ class CoreBackend(Protocol):
         prediction, per step), or None: then the caller runs the steps one by one (the reference always)."""
         ...
 
+    def prepare(self, dim: int, *, estimates: bool, stretch: bool) -> None:
+        """Ready what a run of state dimension ``dim`` (2M + 2N) calls every step or round — herders that
+        ``estimates`` (planning each ``stretch`` in one :meth:`ic_plan` call, or step by step) or with perfect
+        information — before it starts (the fast core: compiles or loads its kernels; the reference: nothing).
+        What else a run may call (a fallback) is readied at its first use."""
+        ...
+
 
 @dataclass(frozen=True)
 class StretchPlan:
@@ -160,6 +167,9 @@ class ReferenceCore:
     """Today's numpy functions, unchanged: the oracle and the benchmarks' baseline."""
 
     name: str = "reference"
+
+    def prepare(self, dim: int, *, estimates: bool, stretch: bool) -> None:
+        return None
 
     def evader_velocity(self, model: HerdModel, x: Array, u: Array) -> Array:
         return models.evader_velocity(model, x, u)
@@ -293,7 +303,8 @@ class PackedHerd:
 class FastCore:
     """The compiled per-step core (:mod:`cic_swarm.core.kernels`); the reference for what it cannot compile.
 
-    The first use imports numba and loads (or, on a fresh install, compiles) the kernels.
+    Creating it imports numba; each kernel is loaded (or, on a fresh install, compiled) at its first use, or
+    before the run by :meth:`prepare`.
     """
 
     name = "fast"
@@ -301,7 +312,7 @@ class FastCore:
     def __init__(self) -> None:
         from cic_swarm.core import kernels  # lazy: the reference path never imports numba
 
-        self._k = kernels
+        self._k: Any = _Prepared(kernels)
         self._ref = ReferenceCore()
         self.newton = fusion.NewtonKernels(
             self.simplex_qp,
@@ -449,7 +460,10 @@ class FastCore:
         order = None if validate or solver != "fast" else _fusion_order(pairs, objective, ids)
         args = None if order is None else _round_args(pairs, objective, lam0, order)
         if order is not None and args is not None:
-            out = _call(self._k.codkf_round, *args)
+            k = self._k
+            out = _call(
+                k.codkf_round if args[0].shape[1] < k.QUASI_NEWTON_MIN_DIM else k.codkf_round_qn, *args
+            )
             if out[-1] == 0:
                 return _round_result(out, order)
         return kalman.codkf_update(
@@ -589,6 +603,40 @@ class FastCore:
             return fusion._simplex_qp(H, g, lam)
         out: Array = delta
         return out
+
+    def prepare(self, dim: int, *, estimates: bool, stretch: bool) -> None:
+        """Compile (or load) the kernels of :func:`run_kernels` now, so that a run does not at its first steps."""
+        for name in run_kernels(dim, estimates=estimates, stretch=stretch):
+            getattr(self._k, name)
+
+
+def run_kernels(dim: int, *, estimates: bool, stretch: bool) -> tuple[str, ...]:
+    """The kernels a run of state dimension ``dim`` calls every step or round (a test follows runs' calls):
+    the plant's step; when the herders estimate, the own pair, the round (exact Newton or quasi-Newton by
+    ``dim``) and the NEES, with each ``stretch`` in one call or the IC law, the Jacobians and the prediction
+    step by step; with perfect information, the IC law on the truth."""
+    from cic_swarm.core.kernels import QUASI_NEWTON_MIN_DIM
+
+    ic = ("herd_linearise", "ic_law")
+    if not estimates:
+        return ("plant_step", *ic)
+    steps = ("herder_plan",) if stretch else (*ic, "predict_known_input")
+    round_kernel = "codkf_round" if dim < QUASI_NEWTON_MIN_DIM else "codkf_round_qn"
+    return ("plant_step", *steps, "prior_information", round_kernel, "nees")
+
+
+class _Prepared:
+    """The kernels module, each kernel prepared (:func:`cic_swarm.core.kernels.prepare`) at its first access;
+    after that an attribute like any other (no cost per call)."""
+
+    def __init__(self, module: Any) -> None:
+        self._module = module
+
+    def __getattr__(self, name: str) -> Any:
+        m = self._module
+        value = m.prepare(name) if name in m.SIGNATURES else getattr(m, name)
+        setattr(self, name, value)
+        return value
 
 
 _OBJECTIVE_CODES = {"trace_cov": 0, "logdet": 1, "trace_info": -1}

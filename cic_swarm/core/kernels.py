@@ -12,9 +12,12 @@ The herd is passed packed (see :class:`cic_swarm.core.backend.PackedHerd`): per 
 (:data:`INVERSE`, :data:`EXPONENTIAL`) and its parameters θ, β, τ², σ² (unused ones ignored), the saturation
 amplitude a (0 = no saturation) and the cohesion (c, c_r, c_a) with ``has_cohesion``.
 
-Compilation: ``cache=True`` writes the machine code next to this file (``__pycache__``) or, where the package
-directory is read-only, under ``NUMBA_CACHE_DIR`` or the user's cache directory (numba's rule); a process that
-finds it loads it in milliseconds instead of compiling. The first process on a fresh install compiles.
+Compilation: each public kernel has an explicit signature (:data:`SIGNATURES`) and is compiled for it — or
+loaded from numba's cache — by :func:`prepare`, not at import: a run prepares the kernels it uses before it starts
+(:meth:`cic_swarm.core.backend.FastCore.prepare`), so a fresh install compiles only those (the default CIC run
+needs 5 of the 20). ``cache=True`` writes the machine code next to this file (``__pycache__``) or, where the
+package directory is read-only, under ``NUMBA_CACHE_DIR`` or the user's cache directory (numba's rule); a process
+that finds it loads it in milliseconds instead of compiling.
 """
 
 from __future__ import annotations
@@ -38,9 +41,9 @@ _B = SATURATION_GAIN
 
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
-# Explicit signatures: every kernel is compiled (or loaded from the cache) once, when this module is imported,
-# never in the middle of a run. Inputs are read-only C-contiguous arrays (a writeable array converts to that
-# type; a non-contiguous one does not, and the caller makes it contiguous); outputs are fresh arrays.
+# Explicit signatures: a kernel is compiled (or loaded from the cache) once, for its signature, by prepare().
+# Inputs are read-only C-contiguous arrays (a writeable array converts to that type; a non-contiguous one does
+# not, and the caller makes it contiguous); outputs are fresh arrays.
 _R1 = nt.Array(nt.float64, 1, "C", readonly=True)
 _R2 = nt.Array(nt.float64, 2, "C", readonly=True)
 _I1 = nt.Array(nt.int64, 1, "C", readonly=True)
@@ -52,12 +55,42 @@ _HERD = (_R2, _R2, _I1, _R1, _R1, _R1, _R1, nt.float64, nt.boolean, nt.float64, 
 _Tuple: Any = nt.Tuple
 
 
+SIGNATURES: dict[str, Any] = {}
+"""The public kernels by name, each with the one signature :func:`prepare` compiles it for."""
+_PREPARED: set[str] = set()
+CALLS: dict[str, tuple[str, ...]] = {
+    "plant_step": ("herd_velocity",),
+    "codkf_round": ("identical_groups", "fusion_newton"),
+    "codkf_round_qn": ("identical_groups", "fusion_start", "fusion_quasi_newton"),
+}
+"""The public kernels each public kernel calls (directly or through a helper; a test reads the sources)."""
+
+
 def _kernel(signature: object) -> Callable[[Callable[..., Any]], Any]:
-    """numba.njit with an explicit signature (compiled or loaded at import), cached on disk."""
-    out: Callable[[Callable[..., Any]], Any] = numba.njit(
-        signature, cache=True, nogil=True, error_model="numpy"
-    )
-    return out
+    """numba.njit, cached on disk, registered in :data:`SIGNATURES` with its signature (compiled by
+    :func:`prepare`)."""
+
+    def register(fn: Callable[..., Any]) -> Any:
+        SIGNATURES[fn.__name__] = signature
+        return _jit(fn)
+
+    return register
+
+
+def prepare(name: str) -> Any:
+    """The kernel ``name`` compiled for its signature (or loaded from the cache; once per process), with further
+    compilation disabled: a call whose arrays do not convert to the signature raises ``TypeError`` (numba's
+    "No matching definition"), which the backend answers by making them C-contiguous float64."""
+    kernel = globals()[name]
+    if name not in _PREPARED:
+        if name not in SIGNATURES:
+            raise KeyError(f"{name!r} is not a kernel (one of {', '.join(sorted(SIGNATURES))})")
+        for callee in CALLS.get(name, ()):  # compiled first, so that the caller calls it for its signature
+            prepare(callee)
+        kernel.compile(SIGNATURES[name])
+        kernel.disable_compile()
+        _PREPARED.add(name)
+    return kernel
 
 
 @_jit
@@ -385,9 +418,12 @@ def _predict_known_input(
         xi_bar[r] = xi[r] + dt * f[r]
     for r in range(n2):
         xi_bar[m2 + r] = xi[m2 + r] + dt * udot.flat[r]
-    Jf = np.empty((m2, d))  # the evader rows of J_ξ
-    Jf[:, :m2] = Jfx
-    Jf[:, m2:] = Jfu
+    Jf = np.empty((m2, d))  # the evader rows of J_ξ (element by element: an array assignment compiles numba's
+    for r in range(m2):  # shape-mismatch message formatting, seconds of the first compile)
+        for col in range(m2):
+            Jf[r, col] = Jfx[r, col]
+        for col in range(n2):
+            Jf[r, m2 + col] = Jfu[r, col]
     JP = np.dot(Jf, P)  # the evader rows of J P (BLAS gemm)
     JPJ = np.dot(JP, Jf.T)  # J P Jᵀ, non-zero in the evader block only
     Pb = P.copy()
@@ -572,6 +608,19 @@ def _fusion_value(S: np.ndarray, lam: np.ndarray, objective: int) -> tuple[float
 
 
 @_jit
+def _transposes(G: np.ndarray) -> np.ndarray:
+    """Each (d, d) slice of G (k, d, d) transposed, element by element (an array assignment would compile
+    numba's shape-mismatch message formatting: seconds of the first compile)."""
+    k, d, _ = G.shape
+    Gt = np.empty((k, d, d))
+    for m in range(k):
+        for a in range(d):
+            for b in range(d):
+                Gt[m, a, b] = G[m, b, a]
+    return Gt
+
+
+@_jit
 def _fusion_derivatives(
     S: np.ndarray, lam: np.ndarray, objective: int
 ) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
@@ -612,14 +661,10 @@ def _fusion_derivatives(
     if objective == TRACE_COV:
         C = np.dot(S.reshape(k * d, d), W).reshape(k, d * d)  # C_j = S_j P²
         # Tr(P S_j P S_m P) = ⟨S_j P², (S_m P)ᵀ⟩ = ⟨C_j, G_mᵀ⟩; G_mᵀ = P S_m
-        Gt = np.empty((k, d, d))
-        for m in range(k):
-            Gt[m] = G[m].T
+        Gt = _transposes(G)
         Hm = 2.0 * np.dot(C, Gt.reshape(k, d * d).T)
     else:  # Tr(P S_j P S_m) = ⟨(S_j P)ᵀ, S_m P⟩ = ⟨G_jᵀ, G_m⟩
-        Gt = np.empty((k, d, d))
-        for m in range(k):
-            Gt[m] = G[m].T
+        Gt = _transposes(G)
         Hm = np.dot(Gt.reshape(k, d * d), G.reshape(k, d * d).T)
     for j in range(k):
         for m in range(k):
@@ -761,9 +806,7 @@ def _hessian(S: np.ndarray, P: np.ndarray, W: np.ndarray, objective: int) -> np.
     (k d, d)·(d, d), the arithmetic of :func:`_fusion_derivatives`."""
     k, d, _ = S.shape
     G = np.dot(S.reshape(k * d, d), P).reshape(k, d, d)  # S_j P = (P S_j)ᵀ
-    Gt = np.empty((k, d, d))
-    for m in range(k):
-        Gt[m] = G[m].T
+    Gt = _transposes(G)
     if objective == TRACE_COV:
         C = np.dot(S.reshape(k * d, d), W).reshape(k, d * d)  # C_j = S_j P²
         Hm = 2.0 * np.dot(C, Gt.reshape(k, d * d).T)
@@ -1339,7 +1382,14 @@ so the compiled runs stay within round-off of the reference's (a whole CIC 5×5 
 def _simplex_projection(x: np.ndarray) -> np.ndarray:
     """:func:`cic_swarm.core.fusion._project_simplex` (sort-based Euclidean projection onto the simplex)."""
     k = x.shape[0]
-    u = np.sort(x)[::-1]
+    u = x.copy()  # sorted descending by insertion (k is the number of neighbours; no sort routine to compile)
+    for j in range(1, k):
+        v = u[j]
+        i = j - 1
+        while i >= 0 and u[i] < v:
+            u[i + 1] = u[i]
+            i -= 1
+        u[i + 1] = v
     css = 0.0
     theta = 0.0
     for j in range(k):
@@ -1351,83 +1401,56 @@ def _simplex_projection(x: np.ndarray) -> np.ndarray:
 
 
 @_jit
-def _round_weights(
-    S: np.ndarray, objective: int, w_start: np.ndarray, warm: bool, gap_tol: float, max_iter: int, rtol: float
-) -> tuple[np.ndarray, float, float, int, int]:
-    """(λ, f, gap, iterations, status) of :func:`cic_swarm.core.fusion._solve_fast` with the compiled core's
-    iteration as ``FastCore.newton`` runs it (below :data:`QUASI_NEWTON_MIN_DIM`: :func:`fusion_newton` from
-    the warm start or the uniform λ; else :func:`fusion_quasi_newton` from the warm start or from
-    :func:`fusion_start`'s cold start): identical priors share their group's weight; status 0 ok, else the
-    caller runs the reference (1: S(λ₀) not positive definite, 2: a singular KKT matrix, 3: S(λ) at the
-    returned λ not PD)."""
+def _groups(
+    S: np.ndarray, w_start: np.ndarray, rtol: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(label, reps, count, w0) of the identical priors: each prior's group (:func:`identical_groups`), each
+    group's representative (its first member), size and summed warm-start weight."""
     k = S.shape[0]
     label = identical_groups(S, rtol)
     m = 0
     for j in range(k):
         m = max(m, label[j] + 1)
-    if m == 1:
-        lam = np.full(k, 1.0 / k)
-        iterations = 0
-    else:
-        reps = np.empty(m, dtype=np.int64)
-        count = np.zeros(m)
-        w0 = np.zeros(m)
-        for j in range(k - 1, -1, -1):  # the first member of each group is its representative
-            reps[label[j]] = j
-        for j in range(k):
-            count[label[j]] += 1.0
-            w0[label[j]] += w_start[j]
-        R = np.ascontiguousarray(S[reps])
-        if S.shape[1] >= QUASI_NEWTON_MIN_DIM:
-            w0 = _simplex_projection(w0) if warm else fusion_start(R, objective)
-            w, iterations, value, gap, status = fusion_quasi_newton(R, objective, w0, gap_tol, max_iter, warm)
-        else:
-            w0 = _simplex_projection(w0) if warm else np.full(m, 1.0 / m)
-            w, iterations, value, gap, status = fusion_newton(R, objective, w0, gap_tol, max_iter)
-        if status != 0:
-            return w, 0.0, 0.0, 0, status
-        if m == k:
-            return w, value, gap, iterations, 0
-        lam = np.empty(k)
-        for j in range(k):
-            lam[j] = w[label[j]] / count[label[j]]
+    reps = np.empty(m, dtype=np.int64)
+    count = np.zeros(m)
+    w0 = np.zeros(m)
+    for j in range(k - 1, -1, -1):  # the first member of each group is its representative
+        reps[label[j]] = j
+    for j in range(k):
+        count[label[j]] += 1.0
+        w0[label[j]] += w_start[j]
+    return label, reps, count, w0
+
+
+@_jit
+def _spread(
+    S: np.ndarray, w: np.ndarray, label: np.ndarray, count: np.ndarray, objective: int, iterations: int
+) -> tuple[np.ndarray, float, float, int, int]:
+    """(λ, f, gap, iterations, status) from the groups' weights w: each member gets its group's share, and
+    f and the gap are evaluated at that λ (status 3: S(λ) not PD)."""
+    k = S.shape[0]
+    lam = np.empty(k)
+    for j in range(k):
+        lam[j] = w[label[j]] / count[label[j]]
     lam = np.maximum(lam, 0.0)
     lam = lam / np.sum(lam)
     value, _g, _H, gap, ok = _fusion_derivatives(S, lam, objective)
     return lam, value, gap, iterations, 0 if ok else 3
 
 
-@_kernel(
-    _Tuple((_W1, _W2, _W1, _W2, _W1, nt.float64, nt.float64, nt.int64, nt.int64))(
-        _R3, _R2, _R3, _R2, nt.int64, _R1, nt.boolean, nt.float64, nt.int64, nt.float64
-    )
-)
-def codkf_round(
+@_jit
+def _round_update(
     S: np.ndarray,
     s: np.ndarray,
     C: np.ndarray,
     c: np.ndarray,
-    objective: int,
-    w_start: np.ndarray,
-    warm: bool,
-    gap_tol: float,
-    max_iter: int,
-    rtol: float,
+    weights: tuple[np.ndarray, float, float, int, int],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, int, int]:
-    """One CO-DKF update (co-dkf.md §3 steps 3–5) in one call: what
-    :func:`cic_swarm.core.kalman.codkf_update` computes with ``validate=False`` and the compiled fusion.
-
-    S, s (k, d, d), (k, d): the priors' information in the fusion's order (ascending herder id); C, c: the
-    measurements' information (any order); w_start (k,): the warm start in the fusion's order (if ``warm``).
-
-    ``λ`` by :func:`_round_weights`; ``S* = sym(Σ λ_j S_j)``, ``s* = Σ λ_j s_j``, ``y = Σ c_j``,
-    ``Y = sym(Σ C_j)``; ``x* = S*⁻¹ s*``, ``P̂ = (S* + Y)⁻¹ = L⁻ᵀ L⁻¹``, ``x̂ = x* + P̂ (y − Y x*)``.
-
-    Returns (x̂, P̂, λ, S*, s*, f, gap, iterations, status); status 0 ok, else nothing is to be used and the
-    caller runs the reference (1–3 from the weights, 4: S* or S* + Y not positive definite, 5: x̂ not finite).
-    """
+    """The rest of :func:`codkf_round` from the weights' (λ, f, gap, iterations, status): status 0 ok, else
+    nothing is to be used (1: S(λ₀) not positive definite, 2: a singular KKT matrix, 3: S(λ) at the returned λ
+    not PD, 4: S* or S* + Y not PD, 5: x̂ not finite)."""
     k, d, _ = S.shape
-    lam, value, gap, iterations, status = _round_weights(S, objective, w_start, warm, gap_tol, max_iter, rtol)
+    lam, value, gap, iterations, status = weights
     empty = np.zeros((0, 0))
     if status != 0:
         return lam, empty, lam, empty, lam, value, gap, iterations, status
@@ -1453,6 +1476,81 @@ def codkf_round(
         if not math.isfinite(x_hat[a]):
             return lam, empty, lam, empty, lam, value, gap, iterations, 5
     return x_hat, P_hat, lam, S_star, s_star, value, gap, iterations, 0
+
+
+_ROUND = _Tuple((_W1, _W2, _W1, _W2, _W1, nt.float64, nt.float64, nt.int64, nt.int64))(
+    _R3, _R2, _R3, _R2, nt.int64, _R1, nt.boolean, nt.float64, nt.int64, nt.float64
+)
+
+
+@_kernel(_ROUND)
+def codkf_round(
+    S: np.ndarray,
+    s: np.ndarray,
+    C: np.ndarray,
+    c: np.ndarray,
+    objective: int,
+    w_start: np.ndarray,
+    warm: bool,
+    gap_tol: float,
+    max_iter: int,
+    rtol: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, int, int]:
+    """One CO-DKF update (co-dkf.md §3 steps 3–5) in one call: what
+    :func:`cic_swarm.core.kalman.codkf_update` computes with ``validate=False`` and the compiled fusion.
+
+    S, s (k, d, d), (k, d): the priors' information in the fusion's order (ascending herder id); C, c: the
+    measurements' information (any order); w_start (k,): the warm start in the fusion's order (if ``warm``).
+
+    ``λ`` as :func:`cic_swarm.core.fusion._solve_fast` with the iteration ``FastCore.newton`` runs below
+    :data:`QUASI_NEWTON_MIN_DIM` (:func:`fusion_newton` from the warm start or the uniform λ; identical priors
+    share their group's weight; :func:`codkf_round_qn` is the same round with quasi-Newton, from there on); ``S* = sym(Σ λ_j S_j)``, ``s* = Σ λ_j s_j``, ``y = Σ c_j``,
+    ``Y = sym(Σ C_j)``; ``x* = S*⁻¹ s*``, ``P̂ = (S* + Y)⁻¹ = L⁻ᵀ L⁻¹``, ``x̂ = x* + P̂ (y − Y x*)``.
+
+    Returns (x̂, P̂, λ, S*, s*, f, gap, iterations, status); status 0 ok, else nothing is to be used and the
+    caller runs the reference (1–3 from the weights, 4: S* or S* + Y not positive definite, 5: x̂ not finite).
+    """
+    label, reps, count, w0 = _groups(S, w_start, rtol)
+    m = reps.shape[0]
+    w, iterations, value, gap, status = np.ones(1), 0, 0.0, 0.0, 0  # one group: λ uniform
+    if m > 1:
+        R = np.ascontiguousarray(S[reps])
+        w0 = _simplex_projection(w0) if warm else np.full(m, 1.0 / m)
+        w, iterations, value, gap, status = fusion_newton(R, objective, w0, gap_tol, max_iter)
+    if status == 0 and m < S.shape[0]:  # (each helper called from one place: one specialisation to compile)
+        weights = _spread(S, w, label, count, objective, iterations)
+    else:
+        weights = (w, value, gap, iterations, status)
+    return _round_update(S, s, C, c, weights)
+
+
+@_kernel(_ROUND)
+def codkf_round_qn(
+    S: np.ndarray,
+    s: np.ndarray,
+    C: np.ndarray,
+    c: np.ndarray,
+    objective: int,
+    w_start: np.ndarray,
+    warm: bool,
+    gap_tol: float,
+    max_iter: int,
+    rtol: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, int, int]:
+    """:func:`codkf_round` with the fusion by quasi-Newton (:func:`fusion_quasi_newton` from the warm start or
+    from :func:`fusion_start`'s cold start): the runs' round from :data:`QUASI_NEWTON_MIN_DIM` on."""
+    label, reps, count, w0 = _groups(S, w_start, rtol)
+    m = reps.shape[0]
+    w, iterations, value, gap, status = np.ones(1), 0, 0.0, 0.0, 0  # one group: λ uniform
+    if m > 1:
+        R = np.ascontiguousarray(S[reps])
+        w0 = _simplex_projection(w0) if warm else fusion_start(R, objective)
+        w, iterations, value, gap, status = fusion_quasi_newton(R, objective, w0, gap_tol, max_iter, warm)
+    if status == 0 and m < S.shape[0]:  # (each helper called from one place: one specialisation to compile)
+        weights = _spread(S, w, label, count, objective, iterations)
+    else:
+        weights = (w, value, gap, iterations, status)
+    return _round_update(S, s, C, c, weights)
 
 
 @_kernel(_Tuple((_W1, _W2, nt.boolean))(_R1, _R2, _R1))

@@ -34,7 +34,7 @@ from cic_swarm.transport.messages import Start, Stop, WorldStatus, decode
 
 Progress = Callable[[float, float, str], None]
 
-LOADING_CORE = "loading the core (first run after install: compiling, ≈ 1–1.5 min)"
+LOADING_CORE = "loading the core (first run after install: compiling, ≈ 30–60 s)"
 """What progress says while the core's kernels load (or, once after installing, compile)."""
 
 _log = logging.getLogger("cic_swarm.supervisor")

@@ -230,6 +230,11 @@ class BusConfig:
             "scouting/gossip/enabled": self.gossip,
             "transport/link/tx/lease": round(self.lease_s * 1000.0),
             "transport/link/rx/max_message_size": self.max_message_bytes,
+            # a round's burst must fit in a link's queue: at a round tick every herder sends its pair at once,
+            # and a d = 110 pair is ≈ 100 kB (two 64 kB batches). Zenoh's default of 2 batches per priority
+            # made the router drop round-0 pairs of cic-massive-50x5 in 6 of 8 lockstep runs at load 3–5
+            # (lockstep ≠ sim); 16 (Zenoh's maximum, ≈ 1 MB per link) dropped none.
+            "transport/link/tx/queue/size/data": DATA_QUEUE_BATCHES,
         }
         if conf.get_json("connect/retry") == "null":  # a file's own retry policy stays
             # a session the far end closed (a lease that ran out: a frozen process, a cut link) is connected
@@ -256,6 +261,10 @@ def _load_file(path: str | Path) -> zenoh.Config:
     except zenoh.ZError as exc:
         raise ConfigError(f"zenoh config file {str(path)!r} is invalid: {exc}") from None
 
+
+DATA_QUEUE_BATCHES: Final = 16
+"""Batches of a link's transmission queue for data (``transport/link/tx/queue/size/data``; Zenoh: 1–16,
+default 2): room for one round's information pairs."""
 
 _RUST_AT: Final = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")
 

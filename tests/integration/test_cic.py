@@ -204,3 +204,16 @@ def test_median_final_error_over_seeds_0_to_7_inverse(inverse_run: RunResult) ->
         errors = [res.summary["final_error_max_m"], *pool.map(_final_error, range(1, 8))]
     assert len(errors) == 8
     assert statistics.median(errors) <= HERD_TOL_M, [round(e, 3) for e in errors]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_massive_cic_herd_is_estimated_below_the_noise_from_round_4(seed: int) -> None:
+    """cic-massive-50x5 (d = 110), its first 2 s: every herder's evader estimate below √R after round 4, and
+    consistent (ANEES under its 95 % bound). The whole 200 s run and its herding bars: README (one command)."""
+    data = tomllib.loads(scenario_text("cic-massive-50x5"))
+    data.update(seed=seed, duration_s=2.0, checkpoints_s=[2.0])
+    data["herd"]["split_at_s"] = 1.0  # (before the end of the shortened run, as the schema requires)
+    est = run_sim(parse_scenario(data, "cic-massive-50x5[2 s]")).summary["estimation"]
+    assert est["rmse_evaders_after_round"]["4"] < NOISE_STD_M
+    assert est["rmse_evaders_m"] < NOISE_STD_M
+    assert est["nees_mean"] < est["nees_upper_95"]

@@ -434,6 +434,8 @@ def test_bus_config_defaults_are_safe() -> None:
     conf = cfg.to_zenoh()
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert conf.get_json("transport/link/tx/lease") == "2500"
+    # room for a round's burst of d = 110 pairs (Zenoh's default of 2 batches dropped them: lockstep ≠ sim)
+    assert conf.get_json("transport/link/tx/queue/size/data") == "16"
 
 
 def test_client_config_does_not_listen_by_default() -> None:

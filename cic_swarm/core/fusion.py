@@ -147,9 +147,15 @@ def _as_stack(S_stack: ArrayLike) -> Array:
             f"= {SYMMETRY_RTOL * scale:.3g} (S_stack shape {S.shape})"
         )
     S = 0.5 * (S + S.transpose(0, 2, 1))
-    for j in range(k):
-        if _cholesky(S[j]) is None:
-            raise FusionError(f"S_stack[{j}] is not positive definite (S_stack shape {S.shape})")
+    try:  # every prior factorised in one call (LAPACK potrf per matrix, as _cholesky; k calls cost more)
+        np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        for j in range(k):  # which one: the first that _cholesky rejects
+            if _cholesky(S[j]) is None:
+                raise FusionError(
+                    f"S_stack[{j}] is not positive definite (S_stack shape {S.shape})"
+                ) from None
+        raise FusionError(f"S_stack is not positive definite (S_stack shape {S.shape})") from None
     return S
 
 

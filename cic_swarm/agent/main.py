@@ -667,9 +667,9 @@ def warm_up(sc: Scenario, i: int, run: str) -> None:
             pairs[h.i] = decode(msg.encode(), run=run, expect=Info, limits=limits).pair
             positions[h.i] = u0[h.i]
         core.round_update(pairs, positions)
-    udot = core.command(0.0, truth=(x0, u0))
-    core.predict(0.0)
-    cmd = Command(run=run, k=0, herder=i, udot=core.own_command(udot), plan=np.zeros((3, 2)))
+    steps = 1 if sc.estimation is None else round(sc.estimation.comm_period_s / sc.dt_s)
+    rows, _ = core.plan(0, steps, 0.0, truth=(x0, u0))  # the run's path (one stretch call, or step by step)
+    cmd = Command(run=run, k=0, herder=i, udot=np.asarray(rows[0]), plan=np.zeros((3, 2)))
     decode(cmd.encode(), run=run, expect=Command, limits=limits)
 
 

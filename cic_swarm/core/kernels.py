@@ -23,6 +23,7 @@ that finds it loads it in milliseconds instead of compiling.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +59,7 @@ _Tuple: Any = nt.Tuple
 SIGNATURES: dict[str, Any] = {}
 """The public kernels by name, each with the one signature :func:`prepare` compiles it for."""
 _PREPARED: set[str] = set()
+_PREPARING = threading.RLock()  # (re-entrant: a kernel's callees are prepared under it)
 CALLS: dict[str, tuple[str, ...]] = {
     "plant_step": ("herd_velocity",),
     "codkf_round": ("identical_groups", "fusion_newton"),
@@ -82,14 +84,19 @@ def prepare(name: str) -> Any:
     compilation disabled: a call whose arrays do not convert to the signature raises ``TypeError`` (numba's
     "No matching definition"), which the backend answers by making them C-contiguous float64."""
     kernel = globals()[name]
-    if name not in _PREPARED:
-        if name not in SIGNATURES:
-            raise KeyError(f"{name!r} is not a kernel (one of {', '.join(sorted(SIGNATURES))})")
-        for callee in CALLS.get(name, ()):  # compiled first, so that the caller calls it for its signature
-            prepare(callee)
-        kernel.compile(SIGNATURES[name])
-        kernel.disable_compile()
-        _PREPARED.add(name)
+    if name in _PREPARED:
+        return kernel
+    if name not in SIGNATURES:
+        raise KeyError(f"{name!r} is not a kernel (one of {', '.join(sorted(SIGNATURES))})")
+    with (
+        _PREPARING
+    ):  # herders as threads of one process (tests) prepare at once: one compiles, the others wait
+        if name not in _PREPARED:
+            for callee in CALLS.get(name, ()):  # compiled first: the caller then calls it for its signature
+                prepare(callee)
+            kernel.compile(SIGNATURES[name])
+            kernel.disable_compile()
+            _PREPARED.add(name)
     return kernel
 
 

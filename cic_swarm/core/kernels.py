@@ -23,7 +23,6 @@ that finds it loads it in milliseconds instead of compiling.
 from __future__ import annotations
 
 import math
-import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -59,7 +58,6 @@ _Tuple: Any = nt.Tuple
 SIGNATURES: dict[str, Any] = {}
 """The public kernels by name, each with the one signature :func:`prepare` compiles it for."""
 _PREPARED: set[str] = set()
-_PREPARING = threading.RLock()  # (re-entrant: a kernel's callees are prepared under it)
 CALLS: dict[str, tuple[str, ...]] = {
     "plant_step": ("herd_velocity",),
     "codkf_round": ("identical_groups", "fusion_newton"),
@@ -88,15 +86,16 @@ def prepare(name: str) -> Any:
         return kernel
     if name not in SIGNATURES:
         raise KeyError(f"{name!r} is not a kernel (one of {', '.join(sorted(SIGNATURES))})")
-    with (
-        _PREPARING
-    ):  # herders as threads of one process (tests) prepare at once: one compiles, the others wait
-        if name not in _PREPARED:
-            for callee in CALLS.get(name, ()):  # compiled first: the caller then calls it for its signature
-                prepare(callee)
-            kernel.compile(SIGNATURES[name])
-            kernel.disable_compile()
-            _PREPARED.add(name)
+    for callee in CALLS.get(name, ()):  # compiled first: the caller then calls it for its signature
+        prepare(callee)
+    signature = SIGNATURES[name]
+    try:  # (numba compiles under its own global lock; herders as threads of one process may race here)
+        kernel.compile(signature)
+    except RuntimeError:  # "compilation disabled": another thread compiled it and closed it in between
+        if tuple(signature.args) not in kernel.overloads:
+            raise
+    kernel.disable_compile()
+    _PREPARED.add(name)
     return kernel
 
 

@@ -282,8 +282,9 @@ class HerderCore:
         ``t`` is the time of step k (the tick's); later steps are at j·dt. Also returns the estimate as it
         was at step ``keep_at`` (k <= keep_at <= k+steps), if asked (the next round's prior).
         """
-        if self.est is None and steps == 1:  # perfect information: one command on the truth
-            return [self.own_command(self.command(t, truth=truth))], None
+        if self.est is None and steps == 1 and truth is not None:  # perfect information: IC on the truth
+            ctl = self.team if self.team is not None else self.controller
+            return [ctl.velocities(truth[0], truth[1], t)[self.i].copy()], None  # (command(), own_command())
         fused = self._fused_plan(k, steps, t, keep_at)
         if fused is not None:
             return fused

@@ -205,7 +205,10 @@ class Agent:
         return self.state == "done"
 
     def handle(self, event: Event) -> None:
-        self._woke(self.clock.now())
+        now = self.clock.now()
+        if now - self._active > PAUSE_S:
+            self._woke(now)
+        self._active = now
         if type(event) is tuple:
             react = self._reactions.get(type(event[1]))
             if react is not None:
@@ -216,7 +219,8 @@ class Agent:
         elif isinstance(event, Lost):
             self._on_lost(event)
             return
-        self._pump_round()  # (a no-op but while a round is open)
+        if self.pending is not None:
+            self._pump_round()
 
     def _on_measurement(self, msg: Measurement) -> None:
         if msg.herder == self.i:
@@ -349,7 +353,8 @@ class Agent:
         self._last_tick = self.clock.now()
         if self.pending is not None:  # a tick while a round is open (the next round's): close it first
             self._close_round()
-        self.core.predict_through(self.next_k, tick.k)  # ticks that never arrived (realtime, DROP)
+        if tick.k > self.next_k:  # ticks that never arrived (realtime, DROP)
+            self.core.predict_through(self.next_k, tick.k)
         self.next_k = tick.k + max(self.horizon(tick.k), 1)
         self.processed += 1
         self.policy.on_tick(self, tick)
@@ -383,6 +388,8 @@ class Agent:
         return self.clock.wall()
 
     def horizon(self, k: int) -> int:
+        if self._every == 0:  # (perfect information: every step on its own tick)
+            return 1 if k < self.K else 0
         return horizon(k, self.K, self._every)
 
     def open_round(self, tick: Tick, wait_s: float) -> None:

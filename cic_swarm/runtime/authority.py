@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Final, Protocol
+from typing import Any, Final, Protocol
 
 from cic_swarm.errors import DecodeError
 from cic_swarm.runtime.clock import Clock
@@ -166,6 +166,7 @@ class AgentGuard:
         self._dropped = False  # the world's roster leaves this herder out: it does not wait for it
         self._pairs: dict[int, set[int]] = {}  # round tick → senders heard (herder ids; -1: the world)
         self._alive_world = agent.keys.alive_world
+        self._checks = self._check_table()
 
     # -- the world's reach ------------------------------------------------------------------------------
     def bound(self, now: float) -> int:
@@ -211,43 +212,65 @@ class AgentGuard:
 
     # -- the checks -------------------------------------------------------------------------------------
     def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        check = self._checks.get(type(msg))
+        if check is None:
+            check = self._checks[type(msg)] = _check_of(self._checks, msg)
+        return check(msg)
+
+    def _check_table(self) -> dict[type, Callable[[Any], DecodeError | None]]:
+        """The check of each kind of event, by its type (a type with no rule passes)."""
+        return {
+            LivelinessEvent: self._on_liveliness,
+            Tick: self._on_tick,
+            Info: self._on_round_message,
+            Measurement: self._on_round_message,
+            Stop: self._on_stop,
+            Roster: self._on_roster,
+            Start: self._on_start,
+        }
+
+    def _on_liveliness(self, ev: LivelinessEvent) -> None:
+        if not ev.alive and ev.key == self._alive_world:
+            self._free = True
+
+    def _on_tick(self, tick: Tick) -> DecodeError | None:
         now = self.agent.clock.now()
-        if isinstance(msg, LivelinessEvent):
-            if not msg.alive and msg.key == self._alive_world:
-                self._free = True
-            return None
-        if isinstance(msg, Tick):
-            if msg.k > self.agent.next_k:
-                return self._tick(msg, now)
-            self._seen(msg, now)
-            return None
-        if isinstance(msg, Info | Measurement):
-            return self._round_message(msg, now)
-        if isinstance(msg, Stop) and msg.reason == "done" and self.bound(now) < self.agent.K:
+        if tick.k > self.agent.next_k:
+            return self._tick(tick, now)
+        if tick.k >= self._k_anchor:  # at or behind the frontier: plausible; the newest anchors the reach
+            self._take(tick, now)
+        return None
+
+    def _on_round_message(self, msg: Info | Measurement) -> DecodeError | None:
+        return self._round_message(msg, self.agent.clock.now())
+
+    def _on_stop(self, msg: Stop) -> DecodeError | None:
+        now = self.agent.clock.now()
+        if msg.reason == "done" and self.bound(now) < self.agent.K:
             return DecodeError(
                 f"a 'done' stop while the world can be at step {self.bound(now)} at most, of {self.agent.K}",
                 "implausible",
             )
-        if isinstance(msg, Roster):
-            dropped = self.agent.i not in msg.live  # the world says it steps without us: wherever it is
-            if not dropped and msg.k > self.bound(now):
-                return DecodeError(f"a roster of step {msg.k}, beyond the world's reach", "implausible")
-            self._dropped = dropped
-            if not dropped and msg.k > self._k_anchor:  # (taken back:) the world steps with us from k on
-                self._k_anchor, self._t_anchor = msg.k, now
-        if isinstance(msg, Start) and self.mode is None:
+        return None
+
+    def _on_roster(self, msg: Roster) -> DecodeError | None:
+        now = self.agent.clock.now()
+        dropped = self.agent.i not in msg.live  # the world says it steps without us: wherever it is
+        if not dropped and msg.k > self.bound(now):
+            return DecodeError(f"a roster of step {msg.k}, beyond the world's reach", "implausible")
+        self._dropped = dropped
+        if not dropped and msg.k > self._k_anchor:  # (taken back:) the world steps with us from k on
+            self._k_anchor, self._t_anchor = msg.k, now
+        return None
+
+    def _on_start(self, msg: Start) -> None:
+        if self.mode is None:
             self.mode = msg.mode
             # step 0 is at the start's t0 on the world's clock (or later): no earlier than its receipt here,
             # nor than t0 read on this herder's clock (a herder restarted in a run receives the start late)
             # (but never further back than the run lasts: its steps are all that can have passed)
             ago = min(max(0.0, self.agent.clock.wall() - msg.t0), self.agent.K * self.agent.dt)
-            self._t0 = now - ago
-        return None
-
-    def _seen(self, tick: Tick, now: float) -> None:
-        """A tick at or behind the herder's frontier: plausible; it anchors the reach if it is the newest."""
-        if tick.k >= self._k_anchor:
-            self._take(tick, now)
+            self._t0 = self.agent.clock.now() - ago
 
     def _round_message(self, msg: Info | Measurement, now: float) -> DecodeError | None:
         """A pair or a measurement: of a round tick the world can have reached, and the only one of its
@@ -295,14 +318,43 @@ class WorldGuard:
     def __init__(self, world: GuardedWorld, reach_steps: int) -> None:
         self.world = world
         self.reach = reach_steps
+        self._checks: dict[type, Callable[[Any], DecodeError | None]] = {
+            Stop: self._on_stop,
+            Command: self._on_step_message,
+            HerderStatus: self._on_step_message,
+        }
 
     def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
-        if isinstance(msg, Stop) and msg.reason == "done" and not self.world.done:
+        check = self._checks.get(type(msg))
+        if check is None:
+            check = self._checks[type(msg)] = _check_of(self._checks, msg)
+        return check(msg)
+
+    def _on_stop(self, msg: Stop) -> DecodeError | None:
+        if msg.reason == "done" and not self.world.done:
             return DecodeError("a 'done' stop the world did not send (it sends the only one)", "implausible")
-        if isinstance(msg, Command | HerderStatus) and msg.k > self.world.k + self.reach:
+        return None
+
+    def _on_step_message(self, msg: Command | HerderStatus) -> DecodeError | None:
+        if msg.k > self.world.k + self.reach:
             return DecodeError(
                 f"a {msg.TYPE!r} for step {msg.k} while step {self.world.k} is open (plans reach "
                 f"{self.reach} steps)",
                 "implausible",
             )
         return None
+
+
+def _passes(msg: object) -> None:
+    return None
+
+
+def _check_of(
+    checks: Mapping[type, Callable[[Any], DecodeError | None]], msg: object
+) -> Callable[[Any], DecodeError | None]:
+    """The check of an event whose exact type has none in ``checks``: that of a type it is an instance of
+    (a subclass), or none."""
+    for kind, check in checks.items():
+        if isinstance(msg, kind):
+            return check
+    return _passes

@@ -27,13 +27,13 @@ import heapq
 import itertools
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Self, TypeAlias
 
 from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
-from cic_swarm.runtime.authority import Plausibility, check_known_key
+from cic_swarm.runtime.authority import FAMILY_TYPES, Plausibility, check_known_key
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
@@ -67,7 +67,7 @@ class Lost:
 Event: TypeAlias = "tuple[str, Message] | LivelinessEvent | Lost"
 """What a process receives: a validated message with the key it came on, a liveliness change, or a notice of
 a message the fault layer lost."""
-_KeyInfo: TypeAlias = "tuple[tuple[Family, int | None] | None, str | None]"
+_KeyInfo: TypeAlias = "tuple[tuple[Family, int | None] | None, str | None, type[Message] | None, int | None]"
 
 _FAMILY: dict[type[Message], str] = {Info: "info", Command: "cmd", Measurement: "meas"}
 
@@ -76,6 +76,10 @@ _FAMILY: dict[type[Message], str] = {Info: "info", Command: "cmd", Measurement: 
 class _Route:
     expect: tuple[type[Message], ...]  # the message types this subscription may carry
     liveliness: bool = False
+    types: frozenset[type[Message]] = field(init=False)  # the same, as a set (for ``type(msg) in``)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "types", frozenset(self.expect))
 
 
 class Endpoint:
@@ -110,6 +114,8 @@ class Endpoint:
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
+        post = getattr(bus, "post", None) if self._objects else None
+        self._post: Callable[[str, Message], None] | None = post  # (in process: the object itself)
         self.faults: LinkFaults | None = None
         self.me = WORLD
         self.fault_counts: collections.Counter[str] = collections.Counter()
@@ -222,10 +228,15 @@ class Endpoint:
         info = self._key_info.get(key)
         if info is None:
             info = self._learn_key(key)
-        error = check_known_key(info[0], info[1], key, msg)
-        if error is None and not isinstance(msg, route.expect):
-            names = ", ".join(t.TYPE for t in route.expect)
-            error = DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
+        kind = type(msg)
+        if (  # the common case, decided from what is known of the key (check_known_key in full otherwise)
+            kind in route.types
+            and msg.run == info[1]
+            and (info[2] is None or (kind is info[2] and (info[3] is None or msg.herder == info[3])))  # type: ignore[union-attr]
+        ):
+            error = None
+        else:
+            error = self._key_error(info, key, msg, route)
         for check in self._checks:
             if error is not None:
                 break
@@ -234,6 +245,16 @@ class Endpoint:
             self._reject(key, error)
             return None
         return (key, msg) if self.faults is None else self._through_faults(key, msg)
+
+    @staticmethod
+    def _key_error(info: _KeyInfo, key: str, msg: Message, route: _Route) -> DecodeError | None:
+        """The authority rules of ``key`` (:func:`~cic_swarm.runtime.authority.check_known_key`), then the
+        subscription's expected types, for ``msg``."""
+        error = check_known_key(info[0], info[1], key, msg)
+        if error is None and not isinstance(msg, route.expect):
+            names = ", ".join(t.TYPE for t in route.expect)
+            error = DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
+        return error
 
     def _through_faults(self, key: str, msg: Message) -> Event | None:
         """The fault layer: the message now, a :class:`Lost` notice, or None (held for its latency)."""
@@ -275,8 +296,11 @@ class Endpoint:
         self._checks.append(check)
 
     def _learn_key(self, key: str) -> _KeyInfo:
-        """The key family of ``key`` with its herder id, and the key's run (remembered per key)."""
-        info = (self.keys.family(key), run_of(key))
+        """The key family of ``key`` with its herder id, the key's run, and the one message type the family
+        carries with the herder id it must name (None: any; remembered per key)."""
+        family = self.keys.family(key)
+        want = None if family is None else FAMILY_TYPES[family[0]]
+        info = (family, run_of(key), want, None if family is None else family[1])
         if len(self._key_info) < 4096:
             self._key_info[key] = info
         return info
@@ -302,8 +326,8 @@ class Endpoint:
     # -- sending ----------------------------------------------------------------------------------------
     def publish(self, key: str, msg: Message, *, block: bool = False) -> None:
         """Send ``msg`` on ``key`` (encoded, or as the object itself on an in-process network)."""
-        if self._objects:
-            self.bus.publish(key, msg, block=block)  # type: ignore[arg-type]
+        if self._post is not None:  # (an in-memory publication never waits: ``block`` makes no difference)
+            self._post(key, msg)
             return
         data = msg.encode()
         if self.tap is not None:

@@ -108,16 +108,21 @@ class VirtualRun:
         self._seq = itertools.count()
         self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
         self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
+        self._by_sink: dict[Sink[Any], tuple[Process, Endpoint] | None] = {}  # (None: not a driven process's)
         self._frozen: set[int] = set()  # id() of processes that handle nothing until thawed
         self.interrupted = False
         """Set (by :meth:`interrupt_on_sigint`'s handler): the run raises ``KeyboardInterrupt`` before its next
         event."""
-        network.deliver = self._deliver
+        if delay is None:
+            network.ready = self._ready  # every sample to the run's one FIFO, in publication order
+        else:
+            network.deliver = self._deliver
 
     def add(self, process: Process, endpoint: Endpoint) -> None:
         """Drive ``process``, whose events arrive on ``endpoint`` (processes run in the order added)."""
         self._procs.append((process, endpoint))
         self._targets[endpoint.inbox] = (process, endpoint)
+        self._by_sink.clear()
 
     def freeze(self, process: Process) -> None:
         """Stop ``process`` as SIGSTOP would: its samples queue in its endpoint's channels (each channel's
@@ -141,27 +146,34 @@ class VirtualRun:
     def _dispatch_ready(self) -> bool:
         """Hand every delivered sample to its process, in delivery order (one FIFO for the whole run: no
         per-process inbox, lock or wake-up on this path); a sink the run does not drive gets it as usual."""
-        ready, targets = self._ready, self._targets
+        ready, by_sink = self._ready, self._by_sink
         progressed = bool(ready)
         while ready:
             if self.interrupted:
                 raise KeyboardInterrupt
             sink, item = ready.popleft()
-            target = targets.get(sink.inbox) if isinstance(sink, Channel) else None
-            if target is None or not isinstance(sink, Channel):
+            try:
+                target = by_sink[sink]
+            except KeyError:
+                target = by_sink[sink] = self._target(sink)
+            if target is None:
                 sink.put(item)
                 continue
             process, endpoint = target
-            if process.done or sink.closed:
+            if process.done or sink.closed:  # type: ignore[attr-defined]
                 continue
             if self._frozen and id(process) in self._frozen:
                 sink.put(item)
                 continue
-            sink.received += 1
-            event = endpoint.accept(sink, item)
+            sink.received += 1  # type: ignore[attr-defined]
+            event = endpoint.accept(sink, item)  # type: ignore[arg-type]
             if event is not None:
                 process.handle(event)
         return progressed
+
+    def _target(self, sink: Sink[Any]) -> tuple[Process, Endpoint] | None:
+        """The process (and its endpoint) whose event stream ``sink`` is a channel of, if the run drives it."""
+        return self._targets.get(sink.inbox) if isinstance(sink, Channel) else None
 
     def _step_ready(self) -> bool:
         """Handle every event ready now and every deadline that has come; whether anything happened."""

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import itertools
 import logging
 import threading
 from collections.abc import Callable, Iterable
@@ -608,6 +609,14 @@ def wait_roster(bus: Bus, expected: Iterable[str], timeout_s: float, clock: Cloc
 # ---------------------------------------------------------------------------------------------------------
 # In-memory implementation
 # ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Route:
+    """The subscriptions a concrete key reaches: their sinks, and the names of their participants."""
+
+    sinks: tuple[Sink[Any], ...]
+    receivers: tuple[str, ...]
+
+
 class InMemoryNetwork:
     """A shared, thread-safe "network": every :class:`InMemoryBus` made by :meth:`bus` sees the others.
 
@@ -619,9 +628,7 @@ class InMemoryNetwork:
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._subs: list[tuple[str, Sink[Any], InMemoryBus]] = []
-        self._routes: dict[
-            str, list[tuple[Sink[Any], InMemoryBus]]
-        ] = {}  # key -> matching inboxes; reset on (un)subscribe
+        self._routes: dict[str, _Route] = {}  # key -> its matching sinks; reset on (un)subscribe
         self._live_subs: list[tuple[str, Sink[LivelinessEvent], InMemoryBus]] = []
         self._queryables: list[tuple[str, QueryHandler, InMemoryBus, int]] = []
         self._tokens: dict[int, tuple[str, InMemoryBus]] = {}
@@ -634,6 +641,10 @@ class InMemoryNetwork:
         network: :class:`~cic_swarm.runtime.loop.VirtualRun` delays or drops it on virtual time)."""
         self.objects = objects
         """Whether publications may carry message objects instead of bytes (in-process runs skip encoding)."""
+        self.ready: collections.deque[tuple[Sink[Any], Any]] | None = None
+        """If set, every sample and roster change is appended to it as ``(sink, item)``, in publication order,
+        instead of going through :attr:`deliver` (a simulated network that delivers at once: no call per
+        sample)."""
 
     def bus(self, name: str = "") -> InMemoryBus:
         """A new participant handle."""
@@ -645,19 +656,40 @@ class InMemoryNetwork:
 
     # All the methods below are called by InMemoryBus with its own checks done.
     def _publish(self, key: str, payload: object, sender: InMemoryBus) -> None:
+        ready = self.ready
+        if ready is not None:  # a virtual run: every participant in the run's one thread
+            self.published += 1
+            sinks = self._sinks(key)
+            if len(sinks) == 1:
+                ready.append((sinks[0], (key, payload)))
+            else:  # (one tuple for every receiver: it is never mutated)
+                ready.extend(zip(sinks, itertools.repeat((key, payload))))
+            return
         with self._lock:
             self.published += 1
             route = self._routes.get(key)
             if route is None:
-                route = self._routes[key] = [
-                    (inbox, owner) for expr, inbox, owner in self._subs if key_intersects(expr, key)
-                ]
-            deliver = self.deliver
-            for inbox, owner in route:
-                if deliver is None:
-                    inbox.put((key, payload))
-                else:
-                    deliver(inbox, (key, payload), sender.name, owner.name)
+                route = self._routes[key] = self._route(key)
+            item = (key, payload)
+            if self.deliver is None:
+                for sink in route.sinks:
+                    sink.put(item)
+            else:
+                deliver = self.deliver
+                for sink, receiver in zip(route.sinks, route.receivers, strict=True):
+                    deliver(sink, item, sender.name, receiver)
+
+    def _sinks(self, key: str) -> tuple[Sink[Any], ...]:
+        """The sinks of the subscriptions ``key`` reaches (remembered until the subscriptions change)."""
+        route = self._routes.get(key)
+        if route is None:
+            with self._lock:
+                route = self._routes[key] = self._route(key)
+        return route.sinks
+
+    def _route(self, key: str) -> _Route:
+        matching = [(sink, owner.name) for expr, sink, owner in self._subs if key_intersects(expr, key)]
+        return _Route(tuple(s for s, _ in matching), tuple(n for _, n in matching))
 
     def _subscribe(self, expr: str, inbox: Sink[Received], owner: InMemoryBus) -> Callable[[], None]:
         entry = (expr, inbox, owner)
@@ -720,7 +752,9 @@ class InMemoryNetwork:
 
     def _put_live(self, inbox: Sink[LivelinessEvent], owner: InMemoryBus, event: LivelinessEvent) -> None:
         """A roster change, through the :attr:`deliver` hook when there is one (in order with the samples)."""
-        if self.deliver is None:
+        if self.ready is not None:
+            self.ready.append((inbox, event))
+        elif self.deliver is None:
             inbox.put(event)
         else:
             self.deliver(inbox, event, "", owner.name)
@@ -786,14 +820,27 @@ class InMemoryBus:
         if self._closed:
             raise BusClosedError(f"{self!r} is closed")
         _concrete(key)
-        if type(payload) is bytes:
-            self._network._publish(key, payload, self)
-        elif isinstance(payload, bytearray | memoryview):
-            self._network._publish(key, bytes(payload), self)
-        elif self._network.objects:
-            self._network._publish(key, payload, self)
-        else:
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        if type(payload) is not bytes:
+            payload = self._payload(payload)
+        self._network._publish(key, payload, self)
+
+    def post(self, key: str, msg: object) -> None:
+        """Publish a message object on the concrete ``key`` (an in-process network, ``objects``, only)."""
+        if self._closed:
+            raise BusClosedError(f"{self!r} is closed")
+        _concrete(key)
+        if not self._network.objects:
+            raise TypeError(f"{self!r}: its network carries bytes only, not {type(msg).__name__}")
+        self._network._publish(key, msg, self)
+
+    def _payload(self, payload: object) -> Any:
+        """What goes on the network for a payload that is not ``bytes``: its bytes, or (in-process) the
+        object itself."""
+        if isinstance(payload, bytearray | memoryview):
+            return bytes(payload)
+        if self._network.objects:
+            return payload
+        raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
 
     def subscribe(
         self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None

@@ -607,6 +607,46 @@ def _encoder(type_name: str, leaves: tuple[_Field, ...]) -> Callable[[Any], byte
     return encode
 
 
+def _trusted_maker(cls: type[Any]) -> Callable[..., Any]:
+    """The ``trusted`` constructor of a message class: keyword arguments straight into the instance's
+    ``__dict__``, a default for each field left out (the shared one, or a fresh one from its factory).
+
+    Compiled from the declaration as :func:`_encoder` is; anything else — a missing or an unknown field —
+    goes to :meth:`_Message._trusted_slowly`, which names it.
+    """
+    env: dict[str, Any] = {"new": object.__new__, "MISSING": _REQUIRED, "slowly": cls._trusted_slowly}
+    params, checks, stores = [], [], []
+    for j, (name, make) in enumerate(cls._DEFAULTS.items()):
+        if make is None:  # required
+            params.append(f"{name}=MISSING")
+            checks.append(f"{name} is MISSING")
+        elif name in cls._SHARED:
+            env[f"d{j}"] = cls._SHARED[name]
+            params.append(f"{name}=d{j}")
+        else:  # a fresh default per message
+            env[f"f{j}"] = make
+            params.append(f"{name}=MISSING")
+            stores.append(f"    if {name} is MISSING:\n        {name} = f{j}()")
+        stores.append(f"    d[{name!r}] = {name}")
+    given = ", ".join(f"{name!r}: {name}" for name in cls._DEFAULTS)
+    fallback = f"slowly({{**{{{given}}}, **unknown}})"
+    test = " or ".join(["unknown", *checks])
+    body = [
+        f"def trusted(*, {', '.join(params)}, **unknown):",
+        f"    if {test}:",
+        f"        return {fallback}",
+        "    msg = new(cls)",
+        "    d = msg.__dict__",
+        *stores,
+        "    return msg",
+    ]
+    env["cls"] = cls
+    exec("\n".join(body), env)
+    trusted: Callable[..., Any] = env["trusted"]
+    trusted.__doc__ = _Message.trusted.__doc__
+    return trusted
+
+
 _FIELDS_HEADING: Final = "\n\n    Fields\n    ------\n"
 """Where the generated field list starts in a message's docstring."""
 
@@ -647,6 +687,8 @@ class _Declared:
                 part.path = f"{key}.{part.key}"
         dataclasses.dataclass(frozen=True, eq=False)(cls)
         if not specs:
+            if cls._DEFAULTS:  # a subclass of a message: its own constructor, of its own class
+                setattr(cls, "trusted", staticmethod(_trusted_maker(cls)))  # noqa: B010
             return
         if undeclared := {f.name for f in dataclasses.fields(cast(Any, cls))} - {"run", *specs}:
             raise TypeError(f"{cls.__name__}: fields {sorted(undeclared)} have no field spec")
@@ -660,6 +702,7 @@ class _Declared:
             if isinstance(make, functools.partial) and make.func is _same
         }
         setattr(cls, "encode", _encoder(cls.TYPE, cls.LEAVES))  # noqa: B010 (mypy: not a method assignment)
+        setattr(cls, "trusted", staticmethod(_trusted_maker(cls)))  # noqa: B010 (the same)
         fields = "".join(f"    {spec.key}\n        {spec.doc}\n" for spec in cls.FIELDS)
         cls.__doc__ = f"{cls.__doc__ or ''}{_FIELDS_HEADING}{fields}"
 
@@ -691,8 +734,16 @@ class _Message(_Declared):
         For the hot paths of the world and the agents (a tick, a command plan, a pair, a status per round):
         the receiver's :func:`decode` checks everything on the wire, and in one process (``sim``) the objects
         are handed over as they are. The arrays must not be mutated afterwards (the step logic never
-        mutates an array in place). Fields left out take their defaults.
+        mutates an array in place). Fields left out take their defaults. (Each class compiles its own, from
+        its declaration: :func:`_trusted_maker`.)
         """
+        return cls._trusted_slowly(values)
+
+    @classmethod
+    def _trusted_slowly(cls: type[_M], values: dict[str, Any]) -> _M:
+        """:meth:`trusted` of ``values`` (a field missing from them is :data:`_REQUIRED`): its defaults filled
+        in, or a ``TypeError`` that names the missing or unknown fields."""
+        values = {name: v for name, v in values.items() if v is not _REQUIRED}
         msg = object.__new__(cls)
         d = msg.__dict__
         if len(values) < len(cls._DEFAULTS):

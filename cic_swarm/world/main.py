@@ -207,11 +207,7 @@ class World:
         return self.summary is not None
 
     def handle(self, event: Event) -> None:
-        if isinstance(event, LivelinessEvent):
-            self._on_liveness(event)
-        elif isinstance(event, Lost):
-            self._on_lost(event)
-        else:
+        if type(event) is tuple or not isinstance(event, LivelinessEvent | Lost):
             msg = event[1]
             kind = type(msg)
             if kind in _FROM_HERDERS:
@@ -219,7 +215,11 @@ class World:
             react = self._reactions.get(kind)
             if react is not None:
                 react(msg)
-        if self.policy is not None and not self.done:
+        elif isinstance(event, LivelinessEvent):
+            self._on_liveness(event)
+        else:
+            self._on_lost(event)
+        if self.policy is not None and self.summary is None:
             self.policy.on_input(self)
 
     def deadline(self) -> float | None:
@@ -449,7 +449,13 @@ class World:
 
     def covered(self, k: int) -> bool:
         """Whether every live (or awaited) herder's command for step k is in."""
-        return all(k in self.plans.get(i, ()) for i in self.live | self.awaited)
+        plans = self.plans
+        for herders in (self.live, self.awaited):
+            for i in herders:
+                plan = plans.get(i)
+                if plan is None or k not in plan:
+                    return False
+        return True
 
     def _lacks(self, i: int, k: int, statuses: dict[int, HerderStatus] | None) -> bool:
         """Whether herder i's command for step k (k < K), or its status of round k, is still missing
@@ -528,14 +534,16 @@ class World:
     def integrate(self) -> None:
         """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
         k = self.plant.k
-        udot = np.zeros((self.sc.N, 2))
+        udot = np.zeros(self.plant.u.shape)
+        plans, last = self.plans, self.last_cmd
         for i in self.live:
-            c = self.plans.get(i, {}).pop(k, None)
+            plan = plans.get(i)
+            c = None if plan is None else plan.pop(k, None)
             if c is None:
-                c = self.last_cmd.get(i)
+                c = last.get(i)
             if c is not None:
                 udot[i] = c
-                self.last_cmd[i] = c
+                last[i] = c
         self.plant.step(udot)  # lost herders (and never-heard ones) stand still
         if self.step_hook is not None:
             self.step_hook(self)
@@ -546,7 +554,8 @@ class World:
         due = bool(self._fault_times) and self.plant.t >= self._fault_times[0] - 1e-9
         while self._fault_times and self.plant.t >= self._fault_times[0] - 1e-9:
             self._fault_times.pop(0)
-        self._status("running", force=due)
+        if due or self.clock.now() >= self._next_status:
+            self._status("running", force=due)
         if self.progress is not None and k % self._progress_every == 0:
             self.progress(k, self.K)
 

@@ -25,7 +25,7 @@ import logging
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -107,6 +107,9 @@ class PeersUnheard(SessionBroken):
 
 
 DEAF_ROUNDS = 3
+_NO_WEIGHTS: Final = np.zeros(0)
+"""The fusion weights of a herder that has not fused (shared: made read-only below)."""
+_NO_WEIGHTS.setflags(write=False)
 """See :class:`PeersUnheard`."""
 
 
@@ -350,7 +353,7 @@ class Agent:
         if self.policy.stale(self, tick):
             self.skipped_ticks += 1  # a newer one is behind it: catch up to now, not replay every step
             return
-        self._last_tick = self.clock.now()
+        self._last_tick = self._active  # (now: every event sets it)
         if self.pending is not None:  # a tick while a round is open (the next round's): close it first
             self._close_round()
         if tick.k > self.next_k:  # ticks that never arrived (realtime, DROP)
@@ -358,7 +361,8 @@ class Agent:
         self.next_k = tick.k + max(self.horizon(tick.k), 1)
         self.processed += 1
         self.policy.on_tick(self, tick)
-        self._maybe_linger()
+        if self.next_k > self.K:
+            self._maybe_linger()
 
     def _rejoin(self, tick: Tick) -> None:
         """Join a running run at ``tick``: from a wide prior (the estimate it would have had is lost), with
@@ -522,13 +526,18 @@ class Agent:
         """Command (and predict) from tick k to the next round tick and publish it as one plan; publish the
         status after a round (``fused`` = its NEES and gossip age) and every 10th tick."""
         k = tick.k
-        truth = (np.asarray(tick.x), np.asarray(tick.u))
+        truth = (tick.x, tick.u)  # (arrays: a message's arrays are)
         status = None
         if fused is not None or k % 10 == 0 or k == self.K:
             nees_k, age = fused if fused is not None else (None, 0.0)
             status = self._status(k, nees_k, age, truth)
         rows, _ = self.core.plan(k, self.horizon(k), tick.t, truth)
-        self._publish_plan(k, rows)
+        if len(rows) == 1:  # (_publish_plan of one row)
+            self.ep.publish(
+                self._cmd_key, Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])
+            )
+        else:
+            self._publish_plan(k, rows)
         if status is not None:  # the world records rounds; monitors 10 Hz
             self.ep.publish(self._status_key, status)
 
@@ -604,7 +613,7 @@ class Agent:
             x_hat=x_hat,
             u_hat=u_hat,
             trace_P=trace_p,
-            lam=np.array(list(weights.values()), dtype=np.float64) if weights else np.zeros(0),
+            lam=np.array(list(weights.values()), dtype=np.float64) if weights else _NO_WEIGHTS,
             neighbours=tuple(weights.keys()),
             gap=float(last.gap) if last else 0.0,
             solve_ms=float(last.solve_ms) if last else 0.0,

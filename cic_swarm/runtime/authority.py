@@ -234,11 +234,17 @@ class AgentGuard:
             self._free = True
 
     def _on_tick(self, tick: Tick) -> DecodeError | None:
-        now = self.agent.clock.now()
-        if tick.k > self.agent.next_k:
+        agent, k = self.agent, tick.k
+        now = agent.clock.now()
+        if k > agent.next_k:
             return self._tick(tick, now)
-        if tick.k >= self._k_anchor:  # at or behind the frontier: plausible; the newest anchors the reach
-            self._take(tick, now)
+        if k >= self._k_anchor:  # at or behind the frontier: plausible; the newest anchors the reach
+            self._k_anchor, self._t_anchor = k, now  # (_take, inline: every tick comes here)
+            t0 = now - k * agent.dt
+            if t0 < self._t0:
+                self._t0 = t0
+            self._ahead_since = None
+            self._free = False
         return None
 
     def _on_round_message(self, msg: Info | Measurement) -> DecodeError | None:

@@ -244,7 +244,9 @@ class Endpoint:
         if error is not None:
             self._reject(key, error)
             return None
-        return (key, msg) if self.faults is None else self._through_faults(key, msg)
+        if self.faults is not None:
+            return self._through_faults(key, msg)
+        return item if msg is payload else (key, msg)
 
     @staticmethod
     def _key_error(info: _KeyInfo, key: str, msg: Message, route: _Route) -> DecodeError | None:

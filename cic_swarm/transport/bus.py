@@ -659,7 +659,8 @@ class InMemoryNetwork:
         ready = self.ready
         if ready is not None:  # a virtual run: every participant in the run's one thread
             self.published += 1
-            sinks = self._sinks(key)
+            route = self._routes.get(key)
+            sinks = self._sinks(key) if route is None else route.sinks
             if len(sinks) == 1:
                 ready.append((sinks[0], (key, payload)))
             else:  # (one tuple for every receiver: it is never mutated)

@@ -138,6 +138,9 @@ class World:
         self.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
+        self.k = self.plant.k
+        """The open step: the truth is at step k, its commands are being collected (the plant's step, kept
+        here as it moves: it is read for every message)."""
         self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
@@ -315,26 +318,29 @@ class World:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the
         last tick to each herder's next command) and lateness. A command that starts before the open step
         arrived late: it is counted, and only its rows from the open step on are kept."""
-        k = self.plant.k
-        if self._last_msg.get(c.herder) is c:
+        k, h, ck, count = self.plant.k, c.herder, c.k, self.count
+        if self._last_msg.get(h) is c:
             return  # the same message again: the fault layer's duplicate (not sent twice, not counted)
-        self._last_msg[c.herder] = c
-        if c.herder not in self.live and not self._rejoins(c):
+        self._last_msg[h] = c
+        if h not in self.live and not self._rejoins(c):
             return
-        if c.k < k:
-            self.count.late_commands += 1
+        if ck < k:
+            count.late_commands += 1
         else:
-            self.count.messages += 1
-        if c.herder not in self._responded:  # the herder's first command since the last tick
-            self._responded.add(c.herder)
-            self.count.lateness_ms.append((self.clock.now() - self._tick_sent) * 1e3)
-        plan = self.plans.setdefault(c.herder, {})
-        plan[c.k] = c.udot
+            count.messages += 1
+        if h not in self._responded:  # the herder's first command since the last tick
+            self._responded.add(h)
+            count.lateness_ms.append((self.clock.now() - self._tick_sent) * 1e3)
+        plan = self.plans.get(h)
+        if plan is None:
+            plan = self.plans[h] = {}
+        plan[ck] = c.udot
         if len(c.plan):
-            for j, row in enumerate(c.plan, start=c.k + 1):
+            for j, row in enumerate(c.plan, start=ck + 1):
                 plan[j] = row
-        for j in range(c.k, k):
-            plan.pop(j, None)
+        if ck < k:
+            for j in range(ck, k):
+                plan.pop(j, None)
 
     def _rejoins(self, c: Command) -> bool:
         """A command of a herder of the run that is not live (lost, frozen, restarted): it is back in the loop,
@@ -425,10 +431,6 @@ class World:
             self.round_statuses.setdefault(st.k, {})[st.herder] = st  # late ones too (realtime)
 
     # -- the step logic the mode sequences (runtime.modes.WorldSteps) -------------------------------------
-    @property
-    def k(self) -> int:
-        return self.plant.k
-
     def now(self) -> float:
         return self.clock.now()
 
@@ -472,7 +474,9 @@ class World:
 
     def complete(self, k: int) -> bool:
         """Whether :meth:`waiting_for` is empty, without building the set (it runs for every event)."""
-        if not self.awaited and not self.is_round(k) and k < self.K:  # the common case, in one loop
+        if (
+            not self.awaited and k < self.K and (self.erec is None or not self.plant.is_round(k))
+        ):  # common case
             plans = self.plans
             for i in self.live:
                 plan = plans.get(i)
@@ -545,6 +549,7 @@ class World:
                 udot[i] = c
                 last[i] = c
         self.plant.step(udot)  # lost herders (and never-heard ones) stand still
+        self.k = self.plant.k
         if self.step_hook is not None:
             self.step_hook(self)
         while self._comebacks and self.plant.t >= self._comebacks[0][0] - 1e-9:

@@ -65,13 +65,23 @@ class TeamCommand:
         self.controller = scenario.make_controller()
         self._key: tuple[Array, Array, float] | None = None
         self._udot: Array | None = None
+        self._rows: list[Array] = []
 
     def velocities(self, x: Array, u: Array, t: float) -> Array:
         key = self._key
         if key is None or key[0] is not x or key[1] is not u or key[2] != t or self._udot is None:
-            self._udot = self.controller.velocities(x, u, t)
+            self._udot = self.controller.velocities(x, u, t).copy()  # (this tick's own: never written)
+            self._rows = list(self._udot)
             self._key = (x, u, t)
         return self._udot
+
+    def row(self, i: int, x: Array, u: Array, t: float) -> Array:
+        """Herder i's row of :meth:`velocities` (2,): a view of this tick's team command, which nothing
+        writes — one copy of the command per tick, not one per herder."""
+        key = self._key
+        if key is None or key[0] is not x or key[1] is not u or key[2] != t:
+            self.velocities(x, u, t)
+        return self._rows[i]
 
 
 class HerderCore:
@@ -283,8 +293,9 @@ class HerderCore:
         was at step ``keep_at`` (k <= keep_at <= k+steps), if asked (the next round's prior).
         """
         if self.est is None and steps == 1 and truth is not None:  # perfect information: IC on the truth
-            ctl = self.team if self.team is not None else self.controller
-            return [ctl.velocities(truth[0], truth[1], t)[self.i].copy()], None  # (command(), own_command())
+            if self.team is not None:
+                return [self.team.row(self.i, truth[0], truth[1], t)], None
+            return [self.controller.velocities(truth[0], truth[1], t)[self.i].copy()], None  # (own_command)
         fused = self._fused_plan(k, steps, t, keep_at)
         if fused is not None:
             return fused

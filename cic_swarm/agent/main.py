@@ -358,7 +358,7 @@ class Agent:
             self._close_round()
         if tick.k > self.next_k:  # ticks that never arrived (realtime, DROP)
             self.core.predict_through(self.next_k, tick.k)
-        self.next_k = tick.k + max(self.horizon(tick.k), 1)
+        self.next_k = tick.k + (1 if self._every == 0 else max(self.horizon(tick.k), 1))  # (1: every tick)
         self.processed += 1
         self.policy.on_tick(self, tick)
         if self.next_k > self.K:

@@ -212,6 +212,8 @@ class AgentGuard:
 
     # -- the checks -------------------------------------------------------------------------------------
     def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        if type(msg) is Tick:  # (every step: without the table's lookup)
+            return self._on_tick(msg)
         check = self._checks.get(type(msg))
         if check is None:
             check = self._checks[type(msg)] = _check_of(self._checks, msg)

@@ -114,8 +114,9 @@ class Endpoint:
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
-        post = getattr(bus, "post", None) if self._objects else None
-        self._post: Callable[[str, Message], None] | None = post  # (in process: the object itself)
+        poster = getattr(bus, "poster", None) if self._objects else None
+        self._post: Callable[[str, Message], None] | None = poster() if poster is not None else None
+        """Publishes a message object (an in-process network: the object itself, undecoded)."""
         self.faults: LinkFaults | None = None
         self.me = WORLD
         self.fault_counts: collections.Counter[str] = collections.Counter()

@@ -655,7 +655,9 @@ class InMemoryNetwork:
         return self._next_id
 
     # All the methods below are called by InMemoryBus with its own checks done.
-    def _publish(self, key: str, payload: object, sender: InMemoryBus) -> None:
+    def _publish(self, sender: InMemoryBus, key: str, payload: object) -> None:
+        if sender._closed:
+            raise BusClosedError(f"{sender!r} is closed")
         ready = self.ready
         if ready is not None:  # a virtual run: every participant in the run's one thread
             self.published += 1
@@ -689,6 +691,7 @@ class InMemoryNetwork:
         return route.sinks
 
     def _route(self, key: str) -> _Route:
+        _concrete(key)  # (publications are on concrete keys: checked once per key and subscription change)
         matching = [(sink, owner.name) for expr, sink, owner in self._subs if key_intersects(expr, key)]
         return _Route(tuple(s for s, _ in matching), tuple(n for _, n in matching))
 
@@ -818,21 +821,16 @@ class InMemoryBus:
             self._handles.append(handle)
 
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
-        if self._closed:
-            raise BusClosedError(f"{self!r} is closed")
-        _concrete(key)
         if type(payload) is not bytes:
             payload = self._payload(payload)
-        self._network._publish(key, payload, self)
+        self._network._publish(self, key, payload)  # (it checks the key, once per key and subscription)
 
-    def post(self, key: str, msg: object) -> None:
-        """Publish a message object on the concrete ``key`` (an in-process network, ``objects``, only)."""
-        if self._closed:
-            raise BusClosedError(f"{self!r} is closed")
-        _concrete(key)
+    def poster(self) -> Callable[[str, object], None]:
+        """``post(key, msg)``: publish a message object on the concrete ``key`` — what :meth:`publish` does with
+        an object, in one call (an in-process network, ``objects``, only)."""
         if not self._network.objects:
-            raise TypeError(f"{self!r}: its network carries bytes only, not {type(msg).__name__}")
-        self._network._publish(key, msg, self)
+            raise TypeError(f"{self!r}: its network carries bytes only, not message objects")
+        return functools.partial(self._network._publish, self)
 
     def _payload(self, payload: object) -> Any:
         """What goes on the network for a payload that is not ``bytes``: its bytes, or (in-process) the

@@ -138,9 +138,8 @@ class World:
         self.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
-        self.k = self.plant.k
-        """The open step: the truth is at step k, its commands are being collected (the plant's step, kept
-        here as it moves: it is read for every message)."""
+        self._still = (np.zeros(2),) * scenario.N  # every herder's u̇ until its command says otherwise
+        self.k = self.plant.k  # the open step (the plant's, kept here as it moves: read for every message)
         self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
@@ -162,6 +161,7 @@ class World:
         self.mode = ""
         self.policy: WorldPolicy | None = None
         self.summary: dict[str, Any] | None = None
+        self.done = False  # the run is over, its verdict in summary (an attribute: read for every message)
         self._responded: set[int] = set()  # herders whose command came since the last tick
         self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
         self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
@@ -174,6 +174,7 @@ class World:
         self._truth_every = max(1, round(TRUTH_EVERY_S / self.dt))
         self._truth_key = self.keys.world_truth
         self._tick_now: Tick | None = None
+        self._lacking: int | None = None  # a live herder complete() last found without a command
         # a 'done' stop it did not send, commands for steps no plan reaches (plus 1 s of its own lateness)
         reach = 2 * max(self.plant.round_every, 1) + 2 + math.ceil(1.0 / self.dt)
         endpoint.add_check(WorldGuard(self, reach))
@@ -205,10 +206,6 @@ class World:
         }
 
     # -- the reactor ------------------------------------------------------------------------------------
-    @property
-    def done(self) -> bool:
-        return self.summary is not None
-
     def handle(self, event: Event) -> None:
         if type(event) is tuple or not isinstance(event, LivelinessEvent | Lost):
             msg = event[1]
@@ -222,7 +219,7 @@ class World:
             self._on_liveness(event)
         else:
             self._on_lost(event)
-        if self.policy is not None and self.summary is None:
+        if self.policy is not None and not self.done:
             self.policy.on_input(self)
 
     def deadline(self) -> float | None:
@@ -474,15 +471,19 @@ class World:
 
     def complete(self, k: int) -> bool:
         """Whether :meth:`waiting_for` is empty, without building the set (it runs for every event)."""
-        if (
-            not self.awaited and k < self.K and (self.erec is None or not self.plant.is_round(k))
-        ):  # common case
-            plans = self.plans
-            for i in self.live:
-                plan = plans.get(i)
+        if not self.awaited and k < self.K and (self.erec is None or not self.plant.is_round(k)):
+            plans, hint = self.plans, self._lacking  # the common case, in one loop
+            if hint is not None and hint in self.live:  # the herder found missing last: still missing?
+                plan = plans.get(hint)
                 if plan is None or k not in plan:
                     return False
-            return True
+            lacking = None
+            for i in self.live:  # (the last one missing is the likeliest to be missing at the next call)
+                plan = plans.get(i)
+                if plan is None or k not in plan:
+                    lacking = i
+            self._lacking = lacking
+            return lacking is None
         statuses = self._statuses_due(k)
         if self.awaited:
             return not any(self._lacks(i, k, statuses) for i in self.live | self.awaited)
@@ -538,7 +539,7 @@ class World:
     def integrate(self) -> None:
         """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
         k = self.plant.k
-        udot = np.zeros(self.plant.u.shape)
+        rows = list(self._still)  # lost herders (and never-heard ones) stand still
         plans, last = self.plans, self.last_cmd
         for i in self.live:
             plan = plans.get(i)
@@ -546,9 +547,9 @@ class World:
             if c is None:
                 c = last.get(i)
             if c is not None:
-                udot[i] = c
+                rows[i] = c
                 last[i] = c
-        self.plant.step(udot)  # lost herders (and never-heard ones) stand still
+        self.plant.step(np.array(rows, dtype=np.float64))
         self.k = self.plant.k
         if self.step_hook is not None:
             self.step_hook(self)
@@ -566,7 +567,7 @@ class World:
 
     def close_round(self, k: int) -> None:
         """Record the herders' posteriors of round tick k (whatever statuses came for it) against its truth."""
-        statuses = self.round_statuses.pop(k, {})
+        statuses = self.round_statuses.pop(k, None)
         if self.erec is None or not statuses:
             return
         ids = np.array(sorted(statuses))
@@ -601,7 +602,7 @@ class World:
             "success" if summary["success"] else "failed",
             summary["final_error_max_m"],
         )
-        self.summary = summary
+        self.summary, self.done = summary, True
 
     def write_partial(self) -> dict[str, Any] | None:
         """After an interrupt: the summary of the ticks recorded so far (``"complete": false``, the simulated

@@ -28,7 +28,7 @@ import logging
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Final, Protocol
+from typing import Any, Final, Protocol, TypeAlias
 
 from cic_swarm.errors import DecodeError
 from cic_swarm.runtime.clock import Clock
@@ -112,6 +112,37 @@ class Plausibility(Protocol):
         ...
 
 
+Rule: TypeAlias = Callable[[str, Any], "DecodeError | None"]
+"""One rule of a plausibility check, for the events of one type: ``rule(key, event)`` → the reason to reject
+it, or ``None``."""
+
+
+class RuleBook:
+    """A plausibility check made of one rule per event type (:meth:`rules`); an event of a type with no rule
+    passes. :meth:`rule_for` lets the endpoint call an event's rule directly (found once per type)."""
+
+    def rules(self) -> dict[type, Rule]:
+        """The rule of each event type (exact types; a subclass follows its base's)."""
+        raise NotImplementedError
+
+    _book: dict[type, Rule | None] | None = None  # the rules, and what each other type was found to follow
+
+    def rule_for(self, kind: type) -> Rule | None:
+        """The rule for events of type ``kind``, or None (they pass)."""
+        book = self._book
+        if book is None:
+            book = self._book = dict(self.rules())
+        try:
+            return book[kind]
+        except KeyError:
+            rule = book[kind] = next((r for t, r in list(book.items()) if r and issubclass(kind, t)), None)
+            return rule
+
+    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        rule = self.rule_for(type(msg))
+        return None if rule is None else rule(key, msg)
+
+
 class GuardedAgent(Protocol):
     """What :class:`AgentGuard` reads of a herder (:class:`cic_swarm.agent.main.Agent`)."""
 
@@ -139,7 +170,7 @@ class GuardConfig:
     (the world went on without this herder: it was frozen, cut off, or joined late)."""
 
 
-class AgentGuard:
+class AgentGuard(RuleBook):
     """The plausibility rules of herder i (module docstring), on the herder's own clock.
 
     The world cannot be further than :meth:`bound` steps: in ``lockstep`` it waits for this herder's
@@ -166,7 +197,6 @@ class AgentGuard:
         self._dropped = False  # the world's roster leaves this herder out: it does not wait for it
         self._pairs: dict[int, set[int]] = {}  # round tick → senders heard (herder ids; -1: the world)
         self._alive_world = agent.keys.alive_world
-        self._checks = self._check_table()
 
     # -- the world's reach ------------------------------------------------------------------------------
     def bound(self, now: float) -> int:
@@ -211,16 +241,7 @@ class AgentGuard:
         )
 
     # -- the checks -------------------------------------------------------------------------------------
-    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
-        if type(msg) is Tick:  # (every step: without the table's lookup)
-            return self._on_tick(msg)
-        check = self._checks.get(type(msg))
-        if check is None:
-            check = self._checks[type(msg)] = _check_of(self._checks, msg)
-        return check(msg)
-
-    def _check_table(self) -> dict[type, Callable[[Any], DecodeError | None]]:
-        """The check of each kind of event, by its type (a type with no rule passes)."""
+    def rules(self) -> dict[type, Rule]:
         return {
             LivelinessEvent: self._on_liveliness,
             Tick: self._on_tick,
@@ -231,11 +252,11 @@ class AgentGuard:
             Start: self._on_start,
         }
 
-    def _on_liveliness(self, ev: LivelinessEvent) -> None:
+    def _on_liveliness(self, key: str, ev: LivelinessEvent) -> None:
         if not ev.alive and ev.key == self._alive_world:
             self._free = True
 
-    def _on_tick(self, tick: Tick) -> DecodeError | None:
+    def _on_tick(self, key: str, tick: Tick) -> DecodeError | None:
         agent, k = self.agent, tick.k
         now = agent.clock.now()
         if k > agent.next_k:
@@ -249,10 +270,10 @@ class AgentGuard:
             self._free = False
         return None
 
-    def _on_round_message(self, msg: Info | Measurement) -> DecodeError | None:
+    def _on_round_message(self, key: str, msg: Info | Measurement) -> DecodeError | None:
         return self._round_message(msg, self.agent.clock.now())
 
-    def _on_stop(self, msg: Stop) -> DecodeError | None:
+    def _on_stop(self, key: str, msg: Stop) -> DecodeError | None:
         now = self.agent.clock.now()
         if msg.reason == "done" and self.bound(now) < self.agent.K:
             return DecodeError(
@@ -261,7 +282,7 @@ class AgentGuard:
             )
         return None
 
-    def _on_roster(self, msg: Roster) -> DecodeError | None:
+    def _on_roster(self, key: str, msg: Roster) -> DecodeError | None:
         now = self.agent.clock.now()
         dropped = self.agent.i not in msg.live  # the world says it steps without us: wherever it is
         if not dropped and msg.k > self.bound(now):
@@ -271,7 +292,7 @@ class AgentGuard:
             self._k_anchor, self._t_anchor = msg.k, now
         return None
 
-    def _on_start(self, msg: Start) -> None:
+    def _on_start(self, key: str, msg: Start) -> None:
         if self.mode is None:
             self.mode = msg.mode
             # step 0 is at the start's t0 on the world's clock (or later): no earlier than its receipt here,
@@ -318,7 +339,7 @@ class GuardedWorld(Protocol):
     def done(self) -> bool: ...
 
 
-class WorldGuard:
+class WorldGuard(RuleBook):
     """The plausibility rules of the world: a ``done`` stop is only ever its own (it stops serving once it has
     sent it), and no herder commands — or reports — a step further ahead of the open one than a plan reaches
     (a round and the realtime margin; ``reach_steps``)."""
@@ -326,24 +347,16 @@ class WorldGuard:
     def __init__(self, world: GuardedWorld, reach_steps: int) -> None:
         self.world = world
         self.reach = reach_steps
-        self._checks: dict[type, Callable[[Any], DecodeError | None]] = {
-            Stop: self._on_stop,
-            Command: self._on_step_message,
-            HerderStatus: self._on_step_message,
-        }
 
-    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
-        check = self._checks.get(type(msg))
-        if check is None:
-            check = self._checks[type(msg)] = _check_of(self._checks, msg)
-        return check(msg)
+    def rules(self) -> dict[type, Rule]:
+        return {Stop: self._on_stop, Command: self._on_step_message, HerderStatus: self._on_step_message}
 
-    def _on_stop(self, msg: Stop) -> DecodeError | None:
+    def _on_stop(self, key: str, msg: Stop) -> DecodeError | None:
         if msg.reason == "done" and not self.world.done:
             return DecodeError("a 'done' stop the world did not send (it sends the only one)", "implausible")
         return None
 
-    def _on_step_message(self, msg: Command | HerderStatus) -> DecodeError | None:
+    def _on_step_message(self, key: str, msg: Command | HerderStatus) -> DecodeError | None:
         if msg.k > self.world.k + self.reach:
             return DecodeError(
                 f"a {msg.TYPE!r} for step {msg.k} while step {self.world.k} is open (plans reach "
@@ -351,18 +364,3 @@ class WorldGuard:
                 "implausible",
             )
         return None
-
-
-def _passes(msg: object) -> None:
-    return None
-
-
-def _check_of(
-    checks: Mapping[type, Callable[[Any], DecodeError | None]], msg: object
-) -> Callable[[Any], DecodeError | None]:
-    """The check of an event whose exact type has none in ``checks``: that of a type it is an instance of
-    (a subclass), or none."""
-    for kind, check in checks.items():
-        if isinstance(msg, kind):
-            return check
-    return _passes

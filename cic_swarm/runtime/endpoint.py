@@ -33,7 +33,7 @@ from typing import Any, Self, TypeAlias
 
 from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
-from cic_swarm.runtime.authority import FAMILY_TYPES, Plausibility, check_known_key
+from cic_swarm.runtime.authority import FAMILY_TYPES, Plausibility, Rule, RuleBook, check_known_key
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
@@ -111,6 +111,7 @@ class Endpoint:
         self._ignored: set[str] = set()
         self._key_info: dict[str, _KeyInfo] = {}  # key → its family and run (remembered: a few keys, often)
         self._checks: list[Plausibility] = []
+        self._rules: dict[type, tuple[Rule, ...]] = {}  # event type → the checks' rules for it
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
@@ -209,7 +210,7 @@ class Endpoint:
         if route.liveliness:
             if not isinstance(item, LivelinessEvent):
                 return None
-            for check in self._checks:
+            for check in self._checks_for(LivelinessEvent):
                 check(item.key, item)
             return item
         key, payload = item
@@ -238,10 +239,12 @@ class Endpoint:
             error = None
         else:
             error = self._key_error(info, key, msg, route)
-        for check in self._checks:
-            if error is not None:
-                break
-            error = check(key, msg)
+        if error is None:
+            checks = self._rules.get(kind)
+            for check in self._checks_for(kind) if checks is None else checks:
+                error = check(key, msg)
+                if error is not None:
+                    break
         if error is not None:
             self._reject(key, error)
             return None
@@ -295,8 +298,23 @@ class Endpoint:
 
     def add_check(self, check: Plausibility) -> None:
         """Run ``check`` on every event this endpoint accepts, after the authority rules (a rejection is
-        counted by its reason like any other)."""
+        counted by its reason like any other). A :class:`~cic_swarm.runtime.authority.RuleBook` is asked for
+        its rule for each type of event once, and that rule is called."""
         self._checks.append(check)
+        self._rules.clear()
+
+    def _checks_for(self, kind: type) -> tuple[Rule, ...]:
+        """What to call on an event of type ``kind``, in the order the checks were added (remembered)."""
+        out: list[Rule] = []
+        for check in self._checks:
+            if isinstance(check, RuleBook):
+                rule = check.rule_for(kind)
+                if rule is not None:
+                    out.append(rule)
+            else:
+                out.append(check)
+        self._rules[kind] = rules = tuple(out)
+        return rules
 
     def _learn_key(self, key: str) -> _KeyInfo:
         """The key family of ``key`` with its herder id, the key's run, and the one message type the family

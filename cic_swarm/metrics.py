@@ -83,13 +83,15 @@ class Recorder:
         out: Array = np.sqrt((d**2).sum(axis=3).min(axis=(1, 2)))
         return out
 
-    def record(self, k: int, x: Array, u: Array, goal: Any) -> None:
+    def record(self, k: int, x: Array, u: Array, goal: Any) -> tuple[Array, Array, Array, Array]:
         """Store tick k: truth x (M, 2), u (N, 2), the references and (centroid goals) the errors; then let
-        the goal split if due."""
+        the goal split if due. Returns the goal's outputs at tick k (y, y*, ẏ*, ÿ*: before the split)."""
         t = self.t[k]
         self.x[k], self.u[k] = x, u
-        self.last_k = max(self.last_k, k)
-        y, ref, _, _ = goal.outputs(x, t)
+        if k > self.last_k:
+            self.last_k = k
+        outputs = goal.outputs(x, t)
+        y, ref = outputs[0], outputs[1]
         if goal.kind == "individual":
             self.x_ref[k] = ref  # the errors ‖x − x*‖ follow from x and x* when read
             self._pending.append(k)
@@ -102,6 +104,7 @@ class Recorder:
         # outputs that were controlled up to tick k (so "centroid error at 60 s" is the pre-split centroid).
         if goal.update(x, t):
             self.events.append({"t": float(t), "event": "split", "sizes": np.bincount(goal.groups).tolist()})
+        return outputs  # type: ignore[no-any-return]
 
 
 def settling_time(t: Array, err_max: Array, tol: float) -> float | None:

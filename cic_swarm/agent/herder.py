@@ -64,14 +64,12 @@ class TeamCommand:
     def __init__(self, scenario: Scenario) -> None:
         self.controller = scenario.make_controller()
         self._key: tuple[Array, Array, float] | None = None
-        self._udot: Array | None = None
-        self._rows: list[Array] = []
+        self._udot: Array = np.zeros((scenario.N, 2))
 
     def velocities(self, x: Array, u: Array, t: float) -> Array:
         key = self._key
-        if key is None or key[0] is not x or key[1] is not u or key[2] != t or self._udot is None:
+        if key is None or key[0] is not x or key[1] is not u or key[2] != t:
             self._udot = self.controller.velocities(x, u, t).copy()  # (this tick's own: never written)
-            self._rows = list(self._udot)
             self._key = (x, u, t)
         return self._udot
 
@@ -81,7 +79,8 @@ class TeamCommand:
         key = self._key
         if key is None or key[0] is not x or key[1] is not u or key[2] != t:
             self.velocities(x, u, t)
-        return self._rows[i]
+        row: Array = self._udot[i]
+        return row
 
 
 class HerderCore:

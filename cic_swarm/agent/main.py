@@ -531,7 +531,8 @@ class Agent:
         if fused is not None or k % 10 == 0 or k == self.K:
             nees_k, age = fused if fused is not None else (None, 0.0)
             status = self._status(k, nees_k, age, truth)
-        rows, _ = self.core.plan(k, self.horizon(k), tick.t, truth)
+        steps = (1 if k < self.K else 0) if self._every == 0 else self.horizon(k)  # (horizon(k), inline)
+        rows, _ = self.core.plan(k, steps, tick.t, truth)
         if len(rows) == 1:  # (_publish_plan of one row)
             self.ep.publish(
                 self._cmd_key, Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])

@@ -75,6 +75,9 @@ def serve(process: Process, endpoint: Endpoint, clock: Clock) -> None:
             process.handle(event)
 
 
+_Target: TypeAlias = "tuple[Process, Callable[[Any, Any], Event | None], Callable[[Event], None]]"
+
+
 @dataclass(order=True)
 class _Delivery:
     t: float
@@ -108,7 +111,7 @@ class VirtualRun:
         self._seq = itertools.count()
         self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
         self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
-        self._by_sink: dict[Sink[Any], tuple[Process, Endpoint] | None] = {}  # (None: not a driven process's)
+        self._by_sink: dict[Sink[Any], _Target | None] = {}  # (None: not a driven process's)
         self._frozen: set[int] = set()  # id() of processes that handle nothing until thawed
         self.interrupted = False
         """Set (by :meth:`interrupt_on_sigint`'s handler): the run raises ``KeyboardInterrupt`` before its next
@@ -146,7 +149,7 @@ class VirtualRun:
     def _dispatch_ready(self) -> bool:
         """Hand every delivered sample to its process, in delivery order (one FIFO for the whole run: no
         per-process inbox, lock or wake-up on this path); a sink the run does not drive gets it as usual."""
-        ready, by_sink = self._ready, self._by_sink
+        ready, by_sink, frozen = self._ready, self._by_sink, self._frozen
         progressed = bool(ready)
         while ready:
             if self.interrupted:
@@ -159,21 +162,26 @@ class VirtualRun:
             if target is None:
                 sink.put(item)
                 continue
-            process, endpoint = target
+            process, accept, handle = target
             if process.done or sink.closed:  # type: ignore[attr-defined]
                 continue
-            if self._frozen and id(process) in self._frozen:
+            if frozen and id(process) in frozen:
                 sink.put(item)
                 continue
             sink.received += 1  # type: ignore[attr-defined]
-            event = endpoint.accept(sink, item)  # type: ignore[arg-type]
+            event = accept(sink, item)
             if event is not None:
-                process.handle(event)
+                handle(event)
         return progressed
 
-    def _target(self, sink: Sink[Any]) -> tuple[Process, Endpoint] | None:
-        """The process (and its endpoint) whose event stream ``sink`` is a channel of, if the run drives it."""
-        return self._targets.get(sink.inbox) if isinstance(sink, Channel) else None
+    def _target(self, sink: Sink[Any]) -> _Target | None:
+        """The process whose event stream ``sink`` is a channel of (if the run drives it), with its endpoint's
+        ``accept`` and its ``handle``."""
+        target = self._targets.get(sink.inbox) if isinstance(sink, Channel) else None
+        if target is None:
+            return None
+        process, endpoint = target
+        return process, endpoint.accept, process.handle
 
     def _step_ready(self) -> bool:
         """Handle every event ready now and every deadline that has come; whether anything happened."""

@@ -138,8 +138,7 @@ class World:
         self.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
-        self._still = (np.zeros(2),) * scenario.N  # every herder's u̇ until its command says otherwise
-        self.k = self.plant.k  # the open step (the plant's, kept here as it moves: read for every message)
+        self._init_steps(scenario)
         self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
@@ -162,10 +161,6 @@ class World:
         self.policy: WorldPolicy | None = None
         self.summary: dict[str, Any] | None = None
         self.done = False  # the run is over, its verdict in summary (an attribute: read for every message)
-        self._responded: set[int] = set()  # herders whose command came since the last tick
-        self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
-        self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
-        self._tick_sent = 0.0
         self._start: Start | None = None
         self._start_deadline = self.clock.now() + config.start_timeout_s
         self._next_status = self.clock.now()
@@ -173,11 +168,21 @@ class World:
         self._progress_every = max(1, self.K // 100)
         self._truth_every = max(1, round(TRUTH_EVERY_S / self.dt))
         self._truth_key = self.keys.world_truth
-        self._tick_now: Tick | None = None
-        self._lacking: int | None = None  # a live herder complete() last found without a command
         # a 'done' stop it did not send, commands for steps no plan reaches (plus 1 s of its own lateness)
         reach = 2 * max(self.plant.round_every, 1) + 2 + math.ceil(1.0 / self.dt)
         endpoint.add_check(WorldGuard(self, reach))
+
+    def _init_steps(self, scenario: Scenario) -> None:
+        """The state of the open step (what each message of a step reads)."""
+        self.k = self.plant.k  # the open step (the plant's, kept here as it moves: read for every message)
+        self._still = (np.zeros(2),) * scenario.N  # every herder's u̇ until its command says otherwise
+        self._responded: set[int] = set()  # herders whose command came since the last tick
+        self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
+        self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
+        self._tick_sent = 0.0
+        self._tick_now: Tick | None = None
+        self._refs: tuple[int, Array, Array] | None = None  # step k's references, as recorded (record_truth)
+        self._lacking: int | None = None  # a live herder complete() last found without a command
 
     def _init_faults(self, scenario: Scenario, endpoint: Endpoint) -> None:
         """The scenario's fault model: the world's own fault layer (commands; it observes the pairs as sent),
@@ -442,7 +447,9 @@ class World:
         """Record step k's truth for the verdict, and publish it on ``world/truth`` every
         :data:`TRUTH_EVERY_S` of simulated time (and at the last step) for monitors and recorders."""
         p = self.plant
-        self.rec.record(p.k, p.x, p.u, p.goal)
+        outputs = self.rec.record(p.k, p.x, p.u, p.goal)
+        if p.goal.kind == "individual":  # its references at step k, for the tick (x* and ẋ* of each evader)
+            self._refs = (p.k, outputs[1], outputs[2])
         if p.k % self._truth_every == 0 or p.k == self.K:
             self.ep.publish(self._truth_key, self._tick())  # monitoring: not counted in comm.messages
 
@@ -493,7 +500,8 @@ class World:
         """The truth of the open step as a Tick, built once per step (the tick and ``world/truth`` share it)."""
         p, tick = self.plant, self._tick_now
         if tick is None or tick.k != p.k:
-            x_ref, xd = self._refs_at(p.t)
+            refs = self._refs
+            x_ref, xd = (refs[1], refs[2]) if refs is not None and refs[0] == p.k else self._refs_at(p.t)
             tick = Tick.trusted(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
             self._tick_now = tick
         return tick
@@ -650,13 +658,10 @@ class World:
                 "missed_commands": c.missed_commands,
                 "late_commands": c.late_commands,
                 "skipped_ticks": c.skipped_ticks,
-                "command_latency_ms_p50": _pct(c.lateness_ms, 50),
-                "command_latency_ms_p99": _pct(c.lateness_ms, 99),
-                "tick_lateness_ms_p50": _pct(c.tick_lateness_ms, 50),
-                "tick_lateness_ms_p99": _pct(c.tick_lateness_ms, 99),
+                **_percentiles("command_latency_ms", c.lateness_ms),
+                **_percentiles("tick_lateness_ms", c.tick_lateness_ms),
                 "missed_rounds": sum(self.agent_missed_rounds.values()),
-                "gossip_age_ms_p50": _pct(c.gossip_age_ms, 50),
-                "gossip_age_ms_p99": _pct(c.gossip_age_ms, 99),
+                **_percentiles("gossip_age_ms", c.gossip_age_ms),
             },
         }
         events = sorted(self.events + self._scheduled_events(), key=lambda e: e["t"])
@@ -734,8 +739,12 @@ def _fusion_record(st: HerderStatus) -> FusionRecord:
     return FusionRecord(gap=st.gap, support=support, solve_ms=st.solve_ms, neighbours=len(st.neighbours))
 
 
-def _pct(v: list[float], q: float) -> float | None:
-    return float(np.percentile(v, q)) if v else None
+def _percentiles(name: str, v: list[float]) -> dict[str, float | None]:
+    """``{name}_p50`` and ``{name}_p99`` of ``v`` (None if empty), from one array."""
+    if not v:
+        return {f"{name}_p50": None, f"{name}_p99": None}
+    p50, p99 = np.percentile(np.asarray(v), [50, 99])
+    return {f"{name}_p50": float(p50), f"{name}_p99": float(p99)}
 
 
 def subscribe(endpoint: Endpoint) -> None:

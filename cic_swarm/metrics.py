@@ -79,8 +79,9 @@ class Recorder:
     def min_dist(self) -> Array:
         """(K + 1,) smallest herder–evader distance at every tick [m], from the recorded truth (computed on
         demand, all ticks at once; ticks not recorded yet hold zeros, as do their positions)."""
-        d = self.x[:, None, :, :] - self.u[:, :, None, :]  # (K + 1, N, M, 2): x_j − u_i
-        out: Array = np.sqrt((d**2).sum(axis=3).min(axis=(1, 2)))
+        dx = self.x[:, None, :, 0] - self.u[:, :, None, 0]  # (K + 1, N, M): x_j − u_i, per coordinate
+        dy = self.x[:, None, :, 1] - self.u[:, :, None, 1]
+        out: Array = np.sqrt((dx * dx + dy * dy).min(axis=(1, 2)))  # (= the sum of squares over the pair)
         return out
 
     def record(self, k: int, x: Array, u: Array, goal: Any) -> tuple[Array, Array, Array, Array]:

@@ -612,35 +612,41 @@ def _trusted_maker(cls: type[Any]) -> Callable[..., Any]:
     ``__dict__``, a default for each field left out (the shared one, or a fresh one from its factory).
 
     Compiled from the declaration as :func:`_encoder` is; anything else — a missing or an unknown field —
-    goes to :meth:`_Message._trusted_slowly`, which names it.
+    goes to :meth:`_Message._trusted_slowly`, which names it. (Its own names start with ``__``, which no
+    field's does.)
     """
-    env: dict[str, Any] = {"new": object.__new__, "MISSING": _REQUIRED, "slowly": cls._trusted_slowly}
+    env: dict[str, Any] = {
+        "__new": object.__new__,
+        "__missing": _REQUIRED,
+        "__slowly": cls._trusted_slowly,
+        "__cls": cls,
+    }
     params, checks, stores = [], [], []
     for j, (name, make) in enumerate(cls._DEFAULTS.items()):
+        if name.startswith("__"):
+            raise TypeError(f"{cls.__name__}: a field name may not start with '__' ({name!r})")
         if make is None:  # required
-            params.append(f"{name}=MISSING")
-            checks.append(f"{name} is MISSING")
+            params.append(f"{name}=__missing")
+            checks.append(f"{name} is __missing")
         elif name in cls._SHARED:
-            env[f"d{j}"] = cls._SHARED[name]
-            params.append(f"{name}=d{j}")
+            env[f"__d{j}"] = cls._SHARED[name]
+            params.append(f"{name}=__d{j}")
         else:  # a fresh default per message
-            env[f"f{j}"] = make
-            params.append(f"{name}=MISSING")
-            stores.append(f"    if {name} is MISSING:\n        {name} = f{j}()")
-        stores.append(f"    d[{name!r}] = {name}")
+            env[f"__f{j}"] = make
+            params.append(f"{name}=__missing")
+            stores.append(f"    if {name} is __missing:\n        {name} = __f{j}()")
+        stores.append(f"    __values[{name!r}] = {name}")
     given = ", ".join(f"{name!r}: {name}" for name in cls._DEFAULTS)
-    fallback = f"slowly({{**{{{given}}}, **unknown}})"
-    test = " or ".join(["unknown", *checks])
+    test = " or ".join(["__unknown", *checks])
     body = [
-        f"def trusted(*, {', '.join(params)}, **unknown):",
+        f"def trusted(*, {', '.join(params)}, **__unknown):",
         f"    if {test}:",
-        f"        return {fallback}",
-        "    msg = new(cls)",
-        "    d = msg.__dict__",
+        f"        return __slowly({{**{{{given}}}, **__unknown}})",
+        "    __msg = __new(__cls)",
+        "    __values = __msg.__dict__",
         *stores,
-        "    return msg",
+        "    return __msg",
     ]
-    env["cls"] = cls
     exec("\n".join(body), env)
     trusted: Callable[..., Any] = env["trusted"]
     trusted.__doc__ = _Message.trusted.__doc__

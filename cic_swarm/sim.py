@@ -153,7 +153,7 @@ class ProcessFaults:
             if kind == "kill":
                 self.tokens.pop(h).close()  # the others see its token go, as when a process dies
                 agent.ep.close()
-                agent.state = "done"
+                agent.stop()
             elif kind == "restart":
                 fresh = self.make_agent(h, f"herder-{h}-restart")
                 self.swarm.agents.append(fresh)

@@ -161,7 +161,8 @@ class Agent:
         faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, self.dt)
         endpoint.inject_faults(faults, self.i, ("info", "meas"))
         self.host = socket.gethostname()[:64]
-        self.state = "starting"  # → running → lingering → done
+        self.state = "starting"  # → running → lingering → done (stop())
+        self.done = False  # (state "done": an attribute, read for every message)
         self.policy: AgentPolicy | None = None
         self.participants: set[int] = set()
         self.alive: set[int] = set()
@@ -203,9 +204,11 @@ class Agent:
         }
 
     # -- the reactor ------------------------------------------------------------------------------------
-    @property
-    def done(self) -> bool:
-        return self.state == "done"
+    def stop(self) -> None:
+        """The process is over: it handles nothing more (the world's stop, the end of its linger, or — in a
+        virtual run — a scenario's kill)."""
+        self.state = "done"
+        self.done = True
 
     def handle(self, event: Event) -> None:
         now = self.clock.now()
@@ -238,7 +241,7 @@ class Agent:
         self.world_live = set(msg.live)
 
     def _on_stop(self, msg: Stop) -> None:
-        self.state = "done"
+        self.stop()
 
     def _on_lost(self, lost: Lost) -> None:
         """A message the (simulated) network lost: the round stops waiting for it."""
@@ -278,7 +281,7 @@ class Agent:
                 f"herder {self.i}: peers missing at the start: {missing + ([] if self.world_alive else ['world'])}"
             )
         if self.state == "lingering":
-            self.state = "done"
+            self.stop()
         elif self.pending is not None and now >= self.pending.deadline:
             self._pump_round()
         elif (gone := self._world_gone()) is not None and now >= gone + self.cfg.reconnect_after_s:

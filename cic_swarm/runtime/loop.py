@@ -109,7 +109,7 @@ class VirtualRun:
         self._procs: list[tuple[Process, Endpoint]] = []
         self._heap: list[_Delivery] = []
         self._seq = itertools.count()
-        self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
+        self._ready: collections.deque[tuple[tuple[Sink[Any], ...], Any]] = collections.deque()
         self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
         self._by_sink: dict[Sink[Any], _Target | None] = {}  # (None: not a driven process's)
         self._frozen: set[int] = set()  # id() of processes that handle nothing until thawed
@@ -138,7 +138,7 @@ class VirtualRun:
     def _deliver(self, sink: Sink[Any], item: Any, sender: str, receiver: str) -> None:
         """Every sample of the network: to the run's one FIFO now, or (delayed) to the heap of the future."""
         if self.delay is None or isinstance(item, LivelinessEvent):  # roster changes are not delayed
-            self._ready.append((sink, item))
+            self._ready.append(((sink,), item))
             return
         d = self.delay(item[0], item[1], sender, receiver, self.clock.now())
         if d is None:
@@ -152,26 +152,27 @@ class VirtualRun:
         ready, by_sink, frozen = self._ready, self._by_sink, self._frozen
         progressed = bool(ready)
         while ready:
-            if self.interrupted:
-                raise KeyboardInterrupt
-            sink, item = ready.popleft()
-            try:
-                target = by_sink[sink]
-            except KeyError:
-                target = by_sink[sink] = self._target(sink)
-            if target is None:
-                sink.put(item)
-                continue
-            process, accept, handle = target
-            if process.done or sink.closed:  # type: ignore[attr-defined]
-                continue
-            if frozen and id(process) in frozen:
-                sink.put(item)
-                continue
-            sink.received += 1  # type: ignore[attr-defined]
-            event = accept(sink, item)
-            if event is not None:
-                handle(event)
+            sinks, item = ready.popleft()  # a sample, to each subscription it reaches in turn
+            for sink in sinks:
+                if self.interrupted:
+                    raise KeyboardInterrupt
+                try:
+                    target = by_sink[sink]
+                except KeyError:
+                    target = by_sink[sink] = self._target(sink)
+                if target is None:
+                    sink.put(item)
+                    continue
+                process, accept, handle = target
+                if process.done or sink.closed:  # type: ignore[attr-defined]
+                    continue
+                if frozen and id(process) in frozen:
+                    sink.put(item)
+                    continue
+                sink.received += 1  # type: ignore[attr-defined]
+                event = accept(sink, item)
+                if event is not None:
+                    handle(event)
         return progressed
 
     def _target(self, sink: Sink[Any]) -> _Target | None:
@@ -261,4 +262,4 @@ class VirtualRun:
             self.clock.advance_to(t_next)
             while self._heap and self._heap[0].t <= self.clock.now():
                 due = heapq.heappop(self._heap)
-                self._ready.append((due.sink, due.item))
+                self._ready.append(((due.sink,), due.item))

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import collections
 import functools
-import itertools
 import logging
 import threading
 from collections.abc import Callable, Iterable
@@ -641,10 +640,10 @@ class InMemoryNetwork:
         network: :class:`~cic_swarm.runtime.loop.VirtualRun` delays or drops it on virtual time)."""
         self.objects = objects
         """Whether publications may carry message objects instead of bytes (in-process runs skip encoding)."""
-        self.ready: collections.deque[tuple[Sink[Any], Any]] | None = None
-        """If set, every sample and roster change is appended to it as ``(sink, item)``, in publication order,
-        instead of going through :attr:`deliver` (a simulated network that delivers at once: no call per
-        sample)."""
+        self.ready: collections.deque[tuple[tuple[Sink[Any], ...], Any]] | None = None
+        """If set, every publication and roster change is appended to it as ``(sinks, item)`` — the sinks it
+        reaches, in order — instead of going through :attr:`deliver` (a simulated network that delivers at
+        once: no call, no lock per sample)."""
 
     def bus(self, name: str = "") -> InMemoryBus:
         """A new participant handle."""
@@ -663,10 +662,8 @@ class InMemoryNetwork:
             self.published += 1
             route = self._routes.get(key)
             sinks = self._sinks(key) if route is None else route.sinks
-            if len(sinks) == 1:
-                ready.append((sinks[0], (key, payload)))
-            else:  # (one tuple for every receiver: it is never mutated)
-                ready.extend(zip(sinks, itertools.repeat((key, payload))))
+            if sinks:
+                ready.append((sinks, (key, payload)))  # (one item for every receiver: it is never mutated)
             return
         with self._lock:
             self.published += 1
@@ -757,7 +754,7 @@ class InMemoryNetwork:
     def _put_live(self, inbox: Sink[LivelinessEvent], owner: InMemoryBus, event: LivelinessEvent) -> None:
         """A roster change, through the :attr:`deliver` hook when there is one (in order with the samples)."""
         if self.ready is not None:
-            self.ready.append((inbox, event))
+            self.ready.append(((inbox,), event))
         elif self.deliver is None:
             inbox.put(event)
         else:

@@ -77,9 +77,23 @@ class _Route:
     expect: tuple[type[Message], ...]  # the message types this subscription may carry
     liveliness: bool = False
     types: frozenset[type[Message]] = field(init=False)  # the same, as a set (for ``type(msg) in``)
+    known: dict[str, _Known] = field(init=False)  # key → what passes on it (see Endpoint._accept_known)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "types", frozenset(self.expect))
+        object.__setattr__(self, "known", {})
+
+
+@dataclass(frozen=True)
+class _Known:
+    """A message object on one key of one subscription that passes the key's authority and the subscription's
+    types: exactly of type ``kind``, of run ``run``, naming ``herder`` (None: any) — learnt from the first
+    such message; then the rules of the checks for ``kind``."""
+
+    kind: type[Message]
+    run: str | None
+    herder: int | None
+    rules: tuple[Rule, ...]
 
 
 class Endpoint:
@@ -163,6 +177,7 @@ class Endpoint:
     def ignore(self, key: str) -> None:
         """Drop samples on the concrete ``key`` undecoded (a process's own publications coming back)."""
         self._ignored.add(key)
+        self._forget_known()
 
     # -- receiving --------------------------------------------------------------------------------------
     def next(self, timeout_s: float) -> Event | None:
@@ -207,12 +222,30 @@ class Endpoint:
     def accept(self, channel: Channel[Any], item: Any) -> Event | None:
         """The event of one sample of ``channel`` — decoded and checked — or None (rejected, ignored)."""
         route = self._routes[channel]
-        if route.liveliness:
-            if not isinstance(item, LivelinessEvent):
-                return None
-            for check in self._checks_for(LivelinessEvent):
-                check(item.key, item)
-            return item
+        if not route.liveliness:
+            known = route.known.get(item[0])
+            msg = item[1]
+            if (  # an object of a kind already seen on this key: its authority decided as then
+                known is not None
+                and type(msg) is known.kind
+                and msg.run == known.run
+                and (known.herder is None or msg.herder == known.herder)  # type: ignore[union-attr]
+            ):
+                for rule in known.rules:
+                    if (error := rule(item[0], msg)) is not None:
+                        self._reject(item[0], error)
+                        return None
+                return item if self.faults is None else self._through_faults(item[0], msg)
+            return self._accept_sample(route, item)
+        if not isinstance(item, LivelinessEvent):
+            return None
+        for check in self._checks_for(LivelinessEvent):
+            check(item.key, item)
+        return item
+
+    def _accept_sample(self, route: _Route, item: tuple[str, Any]) -> Event | None:
+        """:meth:`accept` of a sample, in full: decoded (bytes), then the key's authority, the subscription's
+        types, the plausibility checks and the fault layer."""
         key, payload = item
         if key in self._ignored:
             self._tap_received(key, payload, None)
@@ -230,21 +263,14 @@ class Endpoint:
         info = self._key_info.get(key)
         if info is None:
             info = self._learn_key(key)
-        kind = type(msg)
-        if (  # the common case, decided from what is known of the key (check_known_key in full otherwise)
-            kind in route.types
-            and msg.run == info[1]
-            and (info[2] is None or (kind is info[2] and (info[3] is None or msg.herder == info[3])))  # type: ignore[union-attr]
-        ):
-            error = None
-        else:
-            error = self._key_error(info, key, msg, route)
-        if error is None:
-            checks = self._rules.get(kind)
-            for check in self._checks_for(kind) if checks is None else checks:
-                error = check(key, msg)
-                if error is not None:
-                    break
+        error = self._key_error(info, key, msg, route)
+        rules = self._checks_for(type(msg))
+        if error is None and msg is payload and len(route.known) < 4096:  # next time: _Known
+            route.known[key] = _Known(type(msg), info[1], info[3], rules)
+        for rule in rules:
+            if error is not None:
+                break
+            error = rule(key, msg)
         if error is not None:
             self._reject(key, error)
             return None
@@ -302,6 +328,11 @@ class Endpoint:
         its rule for each type of event once, and that rule is called."""
         self._checks.append(check)
         self._rules.clear()
+        self._forget_known()
+
+    def _forget_known(self) -> None:
+        for route in self._routes.values():
+            route.known.clear()
 
     def _checks_for(self, kind: type) -> tuple[Rule, ...]:
         """What to call on an event of type ``kind``, in the order the checks were added (remembered)."""

@@ -16,6 +16,7 @@ from cic_swarm.transport.bus import InMemoryNetwork, LivelinessEvent
 from cic_swarm.transport.keys import FAMILIES, PUBLISHERS, Keys
 from cic_swarm.transport.messages import (
     Command,
+    HerderStatus,
     Info,
     Limits,
     Measurement,
@@ -94,6 +95,31 @@ def test_the_endpoint_applies_authority_to_objects_too() -> None:
     got = ep.try_next()
     assert isinstance(got, tuple) and got[1].herder == 2 and ep.try_next() is None
     assert ep.rejected == {"identity": 1}
+
+
+def test_objects_after_a_genuine_one_on_the_same_key_are_checked_as_the_first() -> None:
+    """The endpoint remembers what passed on a key (to decide the next object at once): a genuine command
+    first does not let a forgery on the same key through — another herder, run or type is still rejected."""
+    net = InMemoryNetwork(objects=True)
+    ep = Endpoint(net.bus("world"), "r", VirtualClock(), limits=Limits(evaders=M, herders=N))
+    ep.subscribe(K.herders("cmd"), Command, HerderStatus)
+    forger = net.bus("forger")
+    genuine = Command(run="r", k=0, herder=2, udot=np.zeros(2))
+    status = HerderStatus(
+        run="r", k=0, herder=2, x_hat=np.zeros((M, 2)), u_hat=np.zeros((N, 2)), trace_P=0.0,
+        lam=np.zeros(0), neighbours=(), gap=0.0, solve_ms=0.0, rejected=0,
+    )  # fmt: skip
+    for msg in (
+        genuine,
+        Command(run="r", k=1, herder=0, udot=np.zeros(2)),  # herder 0 on herder 2's key
+        Command(run="other", k=1, herder=2, udot=np.zeros(2)),  # another run
+        status,  # a status on a command key (the subscription takes both types)
+        genuine,
+    ):
+        forger.publish(K.herder_cmd(2), msg)  # type: ignore[arg-type]
+    got = [ep.try_next() for _ in range(3)]
+    assert [e[1] for e in got if isinstance(e, tuple)] == [genuine, genuine] and got[2] is None
+    assert ep.rejected == {"identity": 1, "run": 1, "type": 1}
 
 
 # -- plausibility: what the world can have sent ------------------------------------------------------------

@@ -33,7 +33,7 @@ from typing import Any, Self, TypeAlias
 
 from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
-from cic_swarm.runtime.authority import FAMILY_TYPES, Plausibility, Rule, RuleBook, check_known_key
+from cic_swarm.runtime.authority import Plausibility, Rule, RuleBook, check_known_key
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
@@ -67,7 +67,7 @@ class Lost:
 Event: TypeAlias = "tuple[str, Message] | LivelinessEvent | Lost"
 """What a process receives: a validated message with the key it came on, a liveliness change, or a notice of
 a message the fault layer lost."""
-_KeyInfo: TypeAlias = "tuple[tuple[Family, int | None] | None, str | None, type[Message] | None, int | None]"
+_KeyInfo: TypeAlias = "tuple[tuple[Family, int | None] | None, str | None]"
 
 _FAMILY: dict[type[Message], str] = {Info: "info", Command: "cmd", Measurement: "meas"}
 
@@ -77,7 +77,7 @@ class _Route:
     expect: tuple[type[Message], ...]  # the message types this subscription may carry
     liveliness: bool = False
     types: frozenset[type[Message]] = field(init=False)  # the same, as a set (for ``type(msg) in``)
-    known: dict[str, _Known] = field(init=False)  # key → what passes on it (see Endpoint._accept_known)
+    known: dict[str, _Known] = field(init=False)  # key → what passes on it (see Endpoint.accept)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "types", frozenset(self.expect))
@@ -239,7 +239,7 @@ class Endpoint:
             return self._accept_sample(route, item)
         if not isinstance(item, LivelinessEvent):
             return None
-        for check in self._checks_for(LivelinessEvent):
+        for check in self._rules_for(LivelinessEvent):
             check(item.key, item)
         return item
 
@@ -264,9 +264,9 @@ class Endpoint:
         if info is None:
             info = self._learn_key(key)
         error = self._key_error(info, key, msg, route)
-        rules = self._checks_for(type(msg))
+        rules = self._rules_for(type(msg))
         if error is None and msg is payload and len(route.known) < 4096:  # next time: _Known
-            route.known[key] = _Known(type(msg), info[1], info[3], rules)
+            route.known[key] = _Known(type(msg), info[1], None if info[0] is None else info[0][1], rules)
         for rule in rules:
             if error is not None:
                 break
@@ -334,8 +334,11 @@ class Endpoint:
         for route in self._routes.values():
             route.known.clear()
 
-    def _checks_for(self, kind: type) -> tuple[Rule, ...]:
+    def _rules_for(self, kind: type) -> tuple[Rule, ...]:
         """What to call on an event of type ``kind``, in the order the checks were added (remembered)."""
+        rules = self._rules.get(kind)
+        if rules is not None:
+            return rules
         out: list[Rule] = []
         for check in self._checks:
             if isinstance(check, RuleBook):
@@ -348,11 +351,8 @@ class Endpoint:
         return rules
 
     def _learn_key(self, key: str) -> _KeyInfo:
-        """The key family of ``key`` with its herder id, the key's run, and the one message type the family
-        carries with the herder id it must name (None: any; remembered per key)."""
-        family = self.keys.family(key)
-        want = None if family is None else FAMILY_TYPES[family[0]]
-        info = (family, run_of(key), want, None if family is None else family[1])
+        """The key family of ``key`` with its herder id, and the key's run (remembered per key)."""
+        info = (self.keys.family(key), run_of(key))
         if len(self._key_info) < 4096:
             self._key_info[key] = info
         return info

@@ -143,6 +143,24 @@ def guard(mode: str | None = "lockstep") -> tuple[AgentGuard, FakeAgent]:
     return g, agent
 
 
+def test_a_guard_finds_each_event_types_rule_once_and_a_subclass_follows_its_base() -> None:
+    """The endpoint calls a guard's rule for an event's type directly (found once per type): the same verdict
+    as calling the guard; a subclass of a message follows its base's rule; a type with no rule passes."""
+
+    class LateTick(Tick):
+        pass
+
+    g, _a = guard("lockstep")
+    far = tick(2990)
+    late = LateTick(run="r", k=2990, t=29.9, x=far.x, u=far.u, x_ref=far.x_ref, xdot_ref=far.xdot_ref)
+    rule = g.rule_for(LateTick)
+    assert rule is not None and rule is g.rule_for(Tick)
+    error = rule(K.world_tick, late)
+    assert error is not None and error.reason == "implausible"
+    command = Command(run="r", k=0, herder=1, udot=np.zeros(2))
+    assert g.rule_for(Command) is None and g(K.herder_cmd(1), command) is None
+
+
 def test_lockstep_a_tick_far_ahead_is_implausible_and_the_next_genuine_one_passes() -> None:
     g, a = guard("lockstep")
     for k in range(0, 500, R):  # the run goes on: each tick is the herder's next

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import logging
 import threading
 import time
@@ -239,6 +240,34 @@ def test_publish_validation(a: InMemoryBus) -> None:
         a.publish(K.world_tick, "text")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="capacity"):
         a.subscribe(K.world_tick, capacity=0)
+
+
+def test_an_object_network_posts_objects_and_a_virtual_run_reads_them_in_order(net: InMemoryNetwork) -> None:
+    """``poster()`` publishes an object in one call (an in-process network only); with ``ready`` set (a
+    virtual run), each publication is one entry — the sinks it reaches and the sample — in publication order."""
+    with pytest.raises(TypeError, match="bytes only"):
+        net.bus("p").poster()
+    objects = InMemoryNetwork(objects=True)
+    sender, one, two = objects.bus("s"), objects.bus("1"), objects.bus("2")
+    s1, s2 = one.subscribe(K.world_tick), two.subscribe(K.herders("cmd"))
+    post, msg = sender.poster(), object()
+    post(K.world_tick, msg)
+    assert s1.try_recv() == (K.world_tick, msg)
+    with pytest.raises(ConfigError, match="concrete key is required"):
+        post(K.herders("cmd"), msg)
+    objects.ready = collections.deque()
+    post(K.herder_cmd(1), msg)
+    post(K.world_tick, "second")
+    post(K.herder_cmd(9), msg)  # (nobody else hears it: one entry per publication that reaches a sink)
+    sender.publish(K.world_status, b"")  # (no subscriber: nothing)
+    assert len(s1) == len(s2) == 0
+    first, second = objects.ready.popleft(), objects.ready.popleft()
+    assert first[1] == (K.herder_cmd(1), msg) and len(first[0]) == 1
+    assert second[1] == (K.world_tick, "second") and len(second[0]) == 1
+    assert objects.ready.popleft()[1] == (K.herder_cmd(9), msg) and not objects.ready
+    sender.close()
+    with pytest.raises(BusClosedError, match="closed"):
+        post(K.world_tick, msg)
 
 
 # -------------------------------------------------------------------------------------------------

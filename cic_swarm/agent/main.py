@@ -107,10 +107,11 @@ class PeersUnheard(SessionBroken):
 
 
 DEAF_ROUNDS = 3
+"""See :class:`PeersUnheard`."""
+
 _NO_WEIGHTS: Final = np.zeros(0)
 """The fusion weights of a herder that has not fused (shared: made read-only below)."""
 _NO_WEIGHTS.setflags(write=False)
-"""See :class:`PeersUnheard`."""
 
 
 @dataclass

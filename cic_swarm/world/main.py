@@ -320,7 +320,7 @@ class World:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the
         last tick to each herder's next command) and lateness. A command that starts before the open step
         arrived late: it is counted, and only its rows from the open step on are kept."""
-        k, h, ck, count = self.k, c.herder, c.k, self.count
+        k, h, ck, count = self.plant.k, c.herder, c.k, self.count
         if self._last_msg.get(h) is c:
             return  # the same message again: the fault layer's duplicate (not sent twice, not counted)
         self._last_msg[h] = c

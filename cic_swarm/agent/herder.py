@@ -64,14 +64,23 @@ class TeamCommand:
     def __init__(self, scenario: Scenario) -> None:
         self.controller = scenario.make_controller()
         self._key: tuple[Array, Array, float] | None = None
-        self._udot: Array | None = None
+        self._udot: Array = np.zeros((scenario.N, 2))
 
     def velocities(self, x: Array, u: Array, t: float) -> Array:
         key = self._key
-        if key is None or key[0] is not x or key[1] is not u or key[2] != t or self._udot is None:
-            self._udot = self.controller.velocities(x, u, t)
+        if key is None or key[0] is not x or key[1] is not u or key[2] != t:
+            self._udot = self.controller.velocities(x, u, t).copy()  # (this tick's own: never written)
             self._key = (x, u, t)
         return self._udot
+
+    def row(self, i: int, x: Array, u: Array, t: float) -> Array:
+        """Herder i's row of :meth:`velocities` (2,): a view of this tick's team command, which nothing
+        writes — one copy of the command per tick, not one per herder."""
+        key = self._key
+        if key is None or key[0] is not x or key[1] is not u or key[2] != t:
+            self.velocities(x, u, t)
+        row: Array = self._udot[i]
+        return row
 
 
 class HerderCore:
@@ -282,8 +291,10 @@ class HerderCore:
         ``t`` is the time of step k (the tick's); later steps are at j·dt. Also returns the estimate as it
         was at step ``keep_at`` (k <= keep_at <= k+steps), if asked (the next round's prior).
         """
-        if self.est is None and steps == 1:  # perfect information: one command on the truth
-            return [self.own_command(self.command(t, truth=truth))], None
+        if self.est is None and steps == 1 and truth is not None:  # perfect information: IC on the truth
+            if self.team is not None:
+                return [self.team.row(self.i, truth[0], truth[1], t)], None
+            return [self.controller.velocities(truth[0], truth[1], t)[self.i].copy()], None  # (own_command)
         fused = self._fused_plan(k, steps, t, keep_at)
         if fused is not None:
             return fused

@@ -25,7 +25,7 @@ import logging
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -109,6 +109,10 @@ class PeersUnheard(SessionBroken):
 DEAF_ROUNDS = 3
 """See :class:`PeersUnheard`."""
 
+_NO_WEIGHTS: Final = np.zeros(0)
+"""The fusion weights of a herder that has not fused (shared: made read-only below)."""
+_NO_WEIGHTS.setflags(write=False)
+
 
 @dataclass
 class PendingRound:
@@ -158,7 +162,8 @@ class Agent:
         faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, self.dt)
         endpoint.inject_faults(faults, self.i, ("info", "meas"))
         self.host = socket.gethostname()[:64]
-        self.state = "starting"  # → running → lingering → done
+        self.state = "starting"  # → running → lingering → done (stop())
+        self.done = False  # (state "done": an attribute, read for every message)
         self.policy: AgentPolicy | None = None
         self.participants: set[int] = set()
         self.alive: set[int] = set()
@@ -200,12 +205,17 @@ class Agent:
         }
 
     # -- the reactor ------------------------------------------------------------------------------------
-    @property
-    def done(self) -> bool:
-        return self.state == "done"
+    def stop(self) -> None:
+        """The process is over: it handles nothing more (the world's stop, the end of its linger, or — in a
+        virtual run — a scenario's kill)."""
+        self.state = "done"
+        self.done = True
 
     def handle(self, event: Event) -> None:
-        self._woke(self.clock.now())
+        now = self.clock.now()
+        if now - self._active > PAUSE_S:
+            self._woke(now)
+        self._active = now
         if type(event) is tuple:
             react = self._reactions.get(type(event[1]))
             if react is not None:
@@ -216,7 +226,8 @@ class Agent:
         elif isinstance(event, Lost):
             self._on_lost(event)
             return
-        self._pump_round()  # (a no-op but while a round is open)
+        if self.pending is not None:
+            self._pump_round()
 
     def _on_measurement(self, msg: Measurement) -> None:
         if msg.herder == self.i:
@@ -231,7 +242,7 @@ class Agent:
         self.world_live = set(msg.live)
 
     def _on_stop(self, msg: Stop) -> None:
-        self.state = "done"
+        self.stop()
 
     def _on_lost(self, lost: Lost) -> None:
         """A message the (simulated) network lost: the round stops waiting for it."""
@@ -271,7 +282,7 @@ class Agent:
                 f"herder {self.i}: peers missing at the start: {missing + ([] if self.world_alive else ['world'])}"
             )
         if self.state == "lingering":
-            self.state = "done"
+            self.stop()
         elif self.pending is not None and now >= self.pending.deadline:
             self._pump_round()
         elif (gone := self._world_gone()) is not None and now >= gone + self.cfg.reconnect_after_s:
@@ -346,14 +357,16 @@ class Agent:
         if self.policy.stale(self, tick):
             self.skipped_ticks += 1  # a newer one is behind it: catch up to now, not replay every step
             return
-        self._last_tick = self.clock.now()
+        self._last_tick = self._active  # (now: every event sets it)
         if self.pending is not None:  # a tick while a round is open (the next round's): close it first
             self._close_round()
-        self.core.predict_through(self.next_k, tick.k)  # ticks that never arrived (realtime, DROP)
-        self.next_k = tick.k + max(self.horizon(tick.k), 1)
+        if tick.k > self.next_k:  # ticks that never arrived (realtime, DROP)
+            self.core.predict_through(self.next_k, tick.k)
+        self.next_k = tick.k + (1 if self._every == 0 else max(self.horizon(tick.k), 1))  # (1: every tick)
         self.processed += 1
         self.policy.on_tick(self, tick)
-        self._maybe_linger()
+        if self.next_k > self.K:
+            self._maybe_linger()
 
     def _rejoin(self, tick: Tick) -> None:
         """Join a running run at ``tick``: from a wide prior (the estimate it would have had is lost), with
@@ -383,6 +396,8 @@ class Agent:
         return self.clock.wall()
 
     def horizon(self, k: int) -> int:
+        if self._every == 0:  # (perfect information: every step on its own tick)
+            return 1 if k < self.K else 0
         return horizon(k, self.K, self._every)
 
     def open_round(self, tick: Tick, wait_s: float) -> None:
@@ -515,13 +530,19 @@ class Agent:
         """Command (and predict) from tick k to the next round tick and publish it as one plan; publish the
         status after a round (``fused`` = its NEES and gossip age) and every 10th tick."""
         k = tick.k
-        truth = (np.asarray(tick.x), np.asarray(tick.u))
+        truth = (tick.x, tick.u)  # (arrays: a message's arrays are)
         status = None
         if fused is not None or k % 10 == 0 or k == self.K:
             nees_k, age = fused if fused is not None else (None, 0.0)
             status = self._status(k, nees_k, age, truth)
-        rows, _ = self.core.plan(k, self.horizon(k), tick.t, truth)
-        self._publish_plan(k, rows)
+        steps = (1 if k < self.K else 0) if self._every == 0 else self.horizon(k)  # (horizon(k), inline)
+        rows, _ = self.core.plan(k, steps, tick.t, truth)
+        if len(rows) == 1:  # (_publish_plan of one row)
+            self.ep.publish(
+                self._cmd_key, Command.trusted(run=self.cfg.run, k=k, herder=self.i, udot=rows[0])
+            )
+        else:
+            self._publish_plan(k, rows)
         if status is not None:  # the world records rounds; monitors 10 Hz
             self.ep.publish(self._status_key, status)
 
@@ -597,7 +618,7 @@ class Agent:
             x_hat=x_hat,
             u_hat=u_hat,
             trace_P=trace_p,
-            lam=np.array(list(weights.values()), dtype=np.float64) if weights else np.zeros(0),
+            lam=np.array(list(weights.values()), dtype=np.float64) if weights else _NO_WEIGHTS,
             neighbours=tuple(weights.keys()),
             gap=float(last.gap) if last else 0.0,
             solve_ms=float(last.solve_ms) if last else 0.0,

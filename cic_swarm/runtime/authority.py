@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Final, Protocol
+from typing import Any, Final, Protocol, TypeAlias
 
 from cic_swarm.errors import DecodeError
 from cic_swarm.runtime.clock import Clock
@@ -112,6 +112,37 @@ class Plausibility(Protocol):
         ...
 
 
+Rule: TypeAlias = Callable[[str, Any], "DecodeError | None"]
+"""One rule of a plausibility check, for the events of one type: ``rule(key, event)`` → the reason to reject
+it, or ``None``."""
+
+
+class RuleBook:
+    """A plausibility check made of one rule per event type (:meth:`rules`); an event of a type with no rule
+    passes. :meth:`rule_for` lets the endpoint call an event's rule directly (found once per type)."""
+
+    def rules(self) -> dict[type, Rule]:
+        """The rule of each event type (exact types; a subclass follows its base's)."""
+        raise NotImplementedError
+
+    _book: dict[type, Rule | None] | None = None  # the rules, and what each other type was found to follow
+
+    def rule_for(self, kind: type) -> Rule | None:
+        """The rule for events of type ``kind``, or None (they pass)."""
+        book = self._book
+        if book is None:
+            book = self._book = dict(self.rules())
+        try:
+            return book[kind]
+        except KeyError:
+            rule = book[kind] = next((r for t, r in list(book.items()) if r and issubclass(kind, t)), None)
+            return rule
+
+    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+        rule = self.rule_for(type(msg))
+        return None if rule is None else rule(key, msg)
+
+
 class GuardedAgent(Protocol):
     """What :class:`AgentGuard` reads of a herder (:class:`cic_swarm.agent.main.Agent`)."""
 
@@ -139,7 +170,7 @@ class GuardConfig:
     (the world went on without this herder: it was frozen, cut off, or joined late)."""
 
 
-class AgentGuard:
+class AgentGuard(RuleBook):
     """The plausibility rules of herder i (module docstring), on the herder's own clock.
 
     The world cannot be further than :meth:`bound` steps: in ``lockstep`` it waits for this herder's
@@ -210,44 +241,65 @@ class AgentGuard:
         )
 
     # -- the checks -------------------------------------------------------------------------------------
-    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
+    def rules(self) -> dict[type, Rule]:
+        return {
+            LivelinessEvent: self._on_liveliness,
+            Tick: self._on_tick,
+            Info: self._on_round_message,
+            Measurement: self._on_round_message,
+            Stop: self._on_stop,
+            Roster: self._on_roster,
+            Start: self._on_start,
+        }
+
+    def _on_liveliness(self, key: str, ev: LivelinessEvent) -> None:
+        if not ev.alive and ev.key == self._alive_world:
+            self._free = True
+
+    def _on_tick(self, key: str, tick: Tick) -> DecodeError | None:
+        agent, k = self.agent, tick.k
+        now = agent.clock.now()
+        if k > agent.next_k:
+            return self._tick(tick, now)
+        if k >= self._k_anchor:  # at or behind the frontier: plausible; the newest anchors the reach
+            self._k_anchor, self._t_anchor = k, now  # (_take, inline: every tick comes here)
+            t0 = now - k * agent.dt
+            if t0 < self._t0:
+                self._t0 = t0
+            self._ahead_since = None
+            self._free = False
+        return None
+
+    def _on_round_message(self, key: str, msg: Info | Measurement) -> DecodeError | None:
+        return self._round_message(msg, self.agent.clock.now())
+
+    def _on_stop(self, key: str, msg: Stop) -> DecodeError | None:
         now = self.agent.clock.now()
-        if isinstance(msg, LivelinessEvent):
-            if not msg.alive and msg.key == self._alive_world:
-                self._free = True
-            return None
-        if isinstance(msg, Tick):
-            if msg.k > self.agent.next_k:
-                return self._tick(msg, now)
-            self._seen(msg, now)
-            return None
-        if isinstance(msg, Info | Measurement):
-            return self._round_message(msg, now)
-        if isinstance(msg, Stop) and msg.reason == "done" and self.bound(now) < self.agent.K:
+        if msg.reason == "done" and self.bound(now) < self.agent.K:
             return DecodeError(
                 f"a 'done' stop while the world can be at step {self.bound(now)} at most, of {self.agent.K}",
                 "implausible",
             )
-        if isinstance(msg, Roster):
-            dropped = self.agent.i not in msg.live  # the world says it steps without us: wherever it is
-            if not dropped and msg.k > self.bound(now):
-                return DecodeError(f"a roster of step {msg.k}, beyond the world's reach", "implausible")
-            self._dropped = dropped
-            if not dropped and msg.k > self._k_anchor:  # (taken back:) the world steps with us from k on
-                self._k_anchor, self._t_anchor = msg.k, now
-        if isinstance(msg, Start) and self.mode is None:
+        return None
+
+    def _on_roster(self, key: str, msg: Roster) -> DecodeError | None:
+        now = self.agent.clock.now()
+        dropped = self.agent.i not in msg.live  # the world says it steps without us: wherever it is
+        if not dropped and msg.k > self.bound(now):
+            return DecodeError(f"a roster of step {msg.k}, beyond the world's reach", "implausible")
+        self._dropped = dropped
+        if not dropped and msg.k > self._k_anchor:  # (taken back:) the world steps with us from k on
+            self._k_anchor, self._t_anchor = msg.k, now
+        return None
+
+    def _on_start(self, key: str, msg: Start) -> None:
+        if self.mode is None:
             self.mode = msg.mode
             # step 0 is at the start's t0 on the world's clock (or later): no earlier than its receipt here,
             # nor than t0 read on this herder's clock (a herder restarted in a run receives the start late)
             # (but never further back than the run lasts: its steps are all that can have passed)
             ago = min(max(0.0, self.agent.clock.wall() - msg.t0), self.agent.K * self.agent.dt)
-            self._t0 = now - ago
-        return None
-
-    def _seen(self, tick: Tick, now: float) -> None:
-        """A tick at or behind the herder's frontier: plausible; it anchors the reach if it is the newest."""
-        if tick.k >= self._k_anchor:
-            self._take(tick, now)
+            self._t0 = self.agent.clock.now() - ago
 
     def _round_message(self, msg: Info | Measurement, now: float) -> DecodeError | None:
         """A pair or a measurement: of a round tick the world can have reached, and the only one of its
@@ -287,7 +339,7 @@ class GuardedWorld(Protocol):
     def done(self) -> bool: ...
 
 
-class WorldGuard:
+class WorldGuard(RuleBook):
     """The plausibility rules of the world: a ``done`` stop is only ever its own (it stops serving once it has
     sent it), and no herder commands — or reports — a step further ahead of the open one than a plan reaches
     (a round and the realtime margin; ``reach_steps``)."""
@@ -296,10 +348,16 @@ class WorldGuard:
         self.world = world
         self.reach = reach_steps
 
-    def __call__(self, key: str, msg: Message | LivelinessEvent) -> DecodeError | None:
-        if isinstance(msg, Stop) and msg.reason == "done" and not self.world.done:
+    def rules(self) -> dict[type, Rule]:
+        return {Stop: self._on_stop, Command: self._on_step_message, HerderStatus: self._on_step_message}
+
+    def _on_stop(self, key: str, msg: Stop) -> DecodeError | None:
+        if msg.reason == "done" and not self.world.done:
             return DecodeError("a 'done' stop the world did not send (it sends the only one)", "implausible")
-        if isinstance(msg, Command | HerderStatus) and msg.k > self.world.k + self.reach:
+        return None
+
+    def _on_step_message(self, key: str, msg: Command | HerderStatus) -> DecodeError | None:
+        if msg.k > self.world.k + self.reach:
             return DecodeError(
                 f"a {msg.TYPE!r} for step {msg.k} while step {self.world.k} is open (plans reach "
                 f"{self.reach} steps)",

@@ -27,13 +27,13 @@ import heapq
 import itertools
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Self, TypeAlias
 
 from cic_swarm.core.faults import WORLD, LinkFaults
 from cic_swarm.errors import DecodeError
-from cic_swarm.runtime.authority import Plausibility, check_known_key
+from cic_swarm.runtime.authority import Plausibility, Rule, RuleBook, check_known_key
 from cic_swarm.runtime.clock import Clock
 from cic_swarm.transport.bus import (
     DEFAULT_CAPACITY,
@@ -76,6 +76,24 @@ _FAMILY: dict[type[Message], str] = {Info: "info", Command: "cmd", Measurement: 
 class _Route:
     expect: tuple[type[Message], ...]  # the message types this subscription may carry
     liveliness: bool = False
+    types: frozenset[type[Message]] = field(init=False)  # the same, as a set (for ``type(msg) in``)
+    known: dict[str, _Known] = field(init=False)  # key → what passes on it (see Endpoint.accept)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "types", frozenset(self.expect))
+        object.__setattr__(self, "known", {})
+
+
+@dataclass(frozen=True)
+class _Known:
+    """A message object on one key of one subscription that passes the key's authority and the subscription's
+    types: exactly of type ``kind``, of run ``run``, naming ``herder`` (None: any) — learnt from the first
+    such message; then the rules of the checks for ``kind``."""
+
+    kind: type[Message]
+    run: str | None
+    herder: int | None
+    rules: tuple[Rule, ...]
 
 
 class Endpoint:
@@ -107,9 +125,13 @@ class Endpoint:
         self._ignored: set[str] = set()
         self._key_info: dict[str, _KeyInfo] = {}  # key → its family and run (remembered: a few keys, often)
         self._checks: list[Plausibility] = []
+        self._rules: dict[type, tuple[Rule, ...]] = {}  # event type → the checks' rules for it
         self._logged: set[str] = set()
         network = getattr(bus, "network", None)
         self._objects = bool(getattr(network, "objects", False))
+        poster = getattr(bus, "poster", None) if self._objects else None
+        self._post: Callable[[str, Message], None] | None = poster() if poster is not None else None
+        """Publishes a message object (an in-process network: the object itself, undecoded)."""
         self.faults: LinkFaults | None = None
         self.me = WORLD
         self.fault_counts: collections.Counter[str] = collections.Counter()
@@ -155,6 +177,7 @@ class Endpoint:
     def ignore(self, key: str) -> None:
         """Drop samples on the concrete ``key`` undecoded (a process's own publications coming back)."""
         self._ignored.add(key)
+        self._forget_known()
 
     # -- receiving --------------------------------------------------------------------------------------
     def next(self, timeout_s: float) -> Event | None:
@@ -199,12 +222,30 @@ class Endpoint:
     def accept(self, channel: Channel[Any], item: Any) -> Event | None:
         """The event of one sample of ``channel`` — decoded and checked — or None (rejected, ignored)."""
         route = self._routes[channel]
-        if route.liveliness:
-            if not isinstance(item, LivelinessEvent):
-                return None
-            for check in self._checks:
-                check(item.key, item)
-            return item
+        if not route.liveliness:
+            known = route.known.get(item[0])
+            msg = item[1]
+            if (  # an object of a kind already seen on this key: its authority decided as then
+                known is not None
+                and type(msg) is known.kind
+                and msg.run == known.run
+                and (known.herder is None or msg.herder == known.herder)  # type: ignore[union-attr]
+            ):
+                for rule in known.rules:
+                    if (error := rule(item[0], msg)) is not None:
+                        self._reject(item[0], error)
+                        return None
+                return item if self.faults is None else self._through_faults(item[0], msg)
+            return self._accept_sample(route, item)
+        if not isinstance(item, LivelinessEvent):
+            return None
+        for check in self._rules_for(LivelinessEvent):
+            check(item.key, item)
+        return item
+
+    def _accept_sample(self, route: _Route, item: tuple[str, Any]) -> Event | None:
+        """:meth:`accept` of a sample, in full: decoded (bytes), then the key's authority, the subscription's
+        types, the plausibility checks and the fault layer."""
         key, payload = item
         if key in self._ignored:
             self._tap_received(key, payload, None)
@@ -222,18 +263,30 @@ class Endpoint:
         info = self._key_info.get(key)
         if info is None:
             info = self._learn_key(key)
+        error = self._key_error(info, key, msg, route)
+        rules = self._rules_for(type(msg))
+        if error is None and msg is payload and len(route.known) < 4096:  # next time: _Known
+            route.known[key] = _Known(type(msg), info[1], None if info[0] is None else info[0][1], rules)
+        for rule in rules:
+            if error is not None:
+                break
+            error = rule(key, msg)
+        if error is not None:
+            self._reject(key, error)
+            return None
+        if self.faults is not None:
+            return self._through_faults(key, msg)
+        return item if msg is payload else (key, msg)
+
+    @staticmethod
+    def _key_error(info: _KeyInfo, key: str, msg: Message, route: _Route) -> DecodeError | None:
+        """The authority rules of ``key`` (:func:`~cic_swarm.runtime.authority.check_known_key`), then the
+        subscription's expected types, for ``msg``."""
         error = check_known_key(info[0], info[1], key, msg)
         if error is None and not isinstance(msg, route.expect):
             names = ", ".join(t.TYPE for t in route.expect)
             error = DecodeError(f"a {msg.TYPE!r} message on {key} (expected {names})", reason="type")
-        for check in self._checks:
-            if error is not None:
-                break
-            error = check(key, msg)
-        if error is not None:
-            self._reject(key, error)
-            return None
-        return (key, msg) if self.faults is None else self._through_faults(key, msg)
+        return error
 
     def _through_faults(self, key: str, msg: Message) -> Event | None:
         """The fault layer: the message now, a :class:`Lost` notice, or None (held for its latency)."""
@@ -271,8 +324,31 @@ class Endpoint:
 
     def add_check(self, check: Plausibility) -> None:
         """Run ``check`` on every event this endpoint accepts, after the authority rules (a rejection is
-        counted by its reason like any other)."""
+        counted by its reason like any other). A :class:`~cic_swarm.runtime.authority.RuleBook` is asked for
+        its rule for each type of event once, and that rule is called."""
         self._checks.append(check)
+        self._rules.clear()
+        self._forget_known()
+
+    def _forget_known(self) -> None:
+        for route in self._routes.values():
+            route.known.clear()
+
+    def _rules_for(self, kind: type) -> tuple[Rule, ...]:
+        """What to call on an event of type ``kind``, in the order the checks were added (remembered)."""
+        rules = self._rules.get(kind)
+        if rules is not None:
+            return rules
+        out: list[Rule] = []
+        for check in self._checks:
+            if isinstance(check, RuleBook):
+                rule = check.rule_for(kind)
+                if rule is not None:
+                    out.append(rule)
+            else:
+                out.append(check)
+        self._rules[kind] = rules = tuple(out)
+        return rules
 
     def _learn_key(self, key: str) -> _KeyInfo:
         """The key family of ``key`` with its herder id, and the key's run (remembered per key)."""
@@ -302,8 +378,8 @@ class Endpoint:
     # -- sending ----------------------------------------------------------------------------------------
     def publish(self, key: str, msg: Message, *, block: bool = False) -> None:
         """Send ``msg`` on ``key`` (encoded, or as the object itself on an in-process network)."""
-        if self._objects:
-            self.bus.publish(key, msg, block=block)  # type: ignore[arg-type]
+        if self._post is not None:  # (an in-memory publication never waits: ``block`` makes no difference)
+            self._post(key, msg)
             return
         data = msg.encode()
         if self.tap is not None:

@@ -75,6 +75,9 @@ def serve(process: Process, endpoint: Endpoint, clock: Clock) -> None:
             process.handle(event)
 
 
+_Target: TypeAlias = "tuple[Process, Callable[[Any, Any], Event | None], Callable[[Event], None]]"
+
+
 @dataclass(order=True)
 class _Delivery:
     t: float
@@ -106,18 +109,23 @@ class VirtualRun:
         self._procs: list[tuple[Process, Endpoint]] = []
         self._heap: list[_Delivery] = []
         self._seq = itertools.count()
-        self._ready: collections.deque[tuple[Sink[Any], Any]] = collections.deque()
+        self._ready: collections.deque[tuple[tuple[Sink[Any], ...], Any]] = collections.deque()
         self._targets: dict[EventInbox, tuple[Process, Endpoint]] = {}
+        self._by_sink: dict[Sink[Any], _Target | None] = {}  # (None: not a driven process's)
         self._frozen: set[int] = set()  # id() of processes that handle nothing until thawed
         self.interrupted = False
         """Set (by :meth:`interrupt_on_sigint`'s handler): the run raises ``KeyboardInterrupt`` before its next
         event."""
-        network.deliver = self._deliver
+        if delay is None:
+            network.ready = self._ready  # every sample to the run's one FIFO, in publication order
+        else:
+            network.deliver = self._deliver
 
     def add(self, process: Process, endpoint: Endpoint) -> None:
         """Drive ``process``, whose events arrive on ``endpoint`` (processes run in the order added)."""
         self._procs.append((process, endpoint))
         self._targets[endpoint.inbox] = (process, endpoint)
+        self._by_sink.clear()
 
     def freeze(self, process: Process) -> None:
         """Stop ``process`` as SIGSTOP would: its samples queue in its endpoint's channels (each channel's
@@ -130,7 +138,7 @@ class VirtualRun:
     def _deliver(self, sink: Sink[Any], item: Any, sender: str, receiver: str) -> None:
         """Every sample of the network: to the run's one FIFO now, or (delayed) to the heap of the future."""
         if self.delay is None or isinstance(item, LivelinessEvent):  # roster changes are not delayed
-            self._ready.append((sink, item))
+            self._ready.append(((sink,), item))
             return
         d = self.delay(item[0], item[1], sender, receiver, self.clock.now())
         if d is None:
@@ -141,27 +149,40 @@ class VirtualRun:
     def _dispatch_ready(self) -> bool:
         """Hand every delivered sample to its process, in delivery order (one FIFO for the whole run: no
         per-process inbox, lock or wake-up on this path); a sink the run does not drive gets it as usual."""
-        ready, targets = self._ready, self._targets
+        ready, by_sink, frozen = self._ready, self._by_sink, self._frozen
         progressed = bool(ready)
         while ready:
-            if self.interrupted:
-                raise KeyboardInterrupt
-            sink, item = ready.popleft()
-            target = targets.get(sink.inbox) if isinstance(sink, Channel) else None
-            if target is None or not isinstance(sink, Channel):
-                sink.put(item)
-                continue
-            process, endpoint = target
-            if process.done or sink.closed:
-                continue
-            if self._frozen and id(process) in self._frozen:
-                sink.put(item)
-                continue
-            sink.received += 1
-            event = endpoint.accept(sink, item)
-            if event is not None:
-                process.handle(event)
+            sinks, item = ready.popleft()  # a sample, to each subscription it reaches in turn
+            for sink in sinks:
+                if self.interrupted:
+                    raise KeyboardInterrupt
+                try:
+                    target = by_sink[sink]
+                except KeyError:
+                    target = by_sink[sink] = self._target(sink)
+                if target is None:
+                    sink.put(item)
+                    continue
+                process, accept, handle = target
+                if process.done or sink.closed:  # type: ignore[attr-defined]
+                    continue
+                if frozen and id(process) in frozen:
+                    sink.put(item)
+                    continue
+                sink.received += 1  # type: ignore[attr-defined]
+                event = accept(sink, item)
+                if event is not None:
+                    handle(event)
         return progressed
+
+    def _target(self, sink: Sink[Any]) -> _Target | None:
+        """The process whose event stream ``sink`` is a channel of (if the run drives it), with its endpoint's
+        ``accept`` and its ``handle``."""
+        target = self._targets.get(sink.inbox) if isinstance(sink, Channel) else None
+        if target is None:
+            return None
+        process, endpoint = target
+        return process, endpoint.accept, process.handle
 
     def _step_ready(self) -> bool:
         """Handle every event ready now and every deadline that has come; whether anything happened."""
@@ -241,4 +262,4 @@ class VirtualRun:
             self.clock.advance_to(t_next)
             while self._heap and self._heap[0].t <= self.clock.now():
                 due = heapq.heappop(self._heap)
-                self._ready.append((due.sink, due.item))
+                self._ready.append(((due.sink,), due.item))

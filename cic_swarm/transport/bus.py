@@ -608,6 +608,14 @@ def wait_roster(bus: Bus, expected: Iterable[str], timeout_s: float, clock: Cloc
 # ---------------------------------------------------------------------------------------------------------
 # In-memory implementation
 # ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _Route:
+    """The subscriptions a concrete key reaches: their sinks, and the names of their participants."""
+
+    sinks: tuple[Sink[Any], ...]
+    receivers: tuple[str, ...]
+
+
 class InMemoryNetwork:
     """A shared, thread-safe "network": every :class:`InMemoryBus` made by :meth:`bus` sees the others.
 
@@ -619,9 +627,7 @@ class InMemoryNetwork:
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._subs: list[tuple[str, Sink[Any], InMemoryBus]] = []
-        self._routes: dict[
-            str, list[tuple[Sink[Any], InMemoryBus]]
-        ] = {}  # key -> matching inboxes; reset on (un)subscribe
+        self._routes: dict[str, _Route] = {}  # key -> its matching sinks; reset on (un)subscribe
         self._live_subs: list[tuple[str, Sink[LivelinessEvent], InMemoryBus]] = []
         self._queryables: list[tuple[str, QueryHandler, InMemoryBus, int]] = []
         self._tokens: dict[int, tuple[str, InMemoryBus]] = {}
@@ -634,6 +640,10 @@ class InMemoryNetwork:
         network: :class:`~cic_swarm.runtime.loop.VirtualRun` delays or drops it on virtual time)."""
         self.objects = objects
         """Whether publications may carry message objects instead of bytes (in-process runs skip encoding)."""
+        self.ready: collections.deque[tuple[tuple[Sink[Any], ...], Any]] | None = None
+        """If set, every publication and roster change is appended to it as ``(sinks, item)`` — the sinks it
+        reaches, in order — instead of going through :attr:`deliver` (a simulated network that delivers at
+        once: no call, no lock per sample)."""
 
     def bus(self, name: str = "") -> InMemoryBus:
         """A new participant handle."""
@@ -644,20 +654,43 @@ class InMemoryNetwork:
         return self._next_id
 
     # All the methods below are called by InMemoryBus with its own checks done.
-    def _publish(self, key: str, payload: object, sender: InMemoryBus) -> None:
+    def _publish(self, sender: InMemoryBus, key: str, payload: object) -> None:
+        if sender._closed:
+            raise BusClosedError(f"{sender!r} is closed")
+        ready = self.ready
+        if ready is not None:  # a virtual run: every participant in the run's one thread
+            self.published += 1
+            route = self._routes.get(key)
+            sinks = self._sinks(key) if route is None else route.sinks
+            if sinks:
+                ready.append((sinks, (key, payload)))  # (one item for every receiver: it is never mutated)
+            return
         with self._lock:
             self.published += 1
             route = self._routes.get(key)
             if route is None:
-                route = self._routes[key] = [
-                    (inbox, owner) for expr, inbox, owner in self._subs if key_intersects(expr, key)
-                ]
-            deliver = self.deliver
-            for inbox, owner in route:
-                if deliver is None:
-                    inbox.put((key, payload))
-                else:
-                    deliver(inbox, (key, payload), sender.name, owner.name)
+                route = self._routes[key] = self._route(key)
+            item = (key, payload)
+            if self.deliver is None:
+                for sink in route.sinks:
+                    sink.put(item)
+            else:
+                deliver = self.deliver
+                for sink, receiver in zip(route.sinks, route.receivers, strict=True):
+                    deliver(sink, item, sender.name, receiver)
+
+    def _sinks(self, key: str) -> tuple[Sink[Any], ...]:
+        """The sinks of the subscriptions ``key`` reaches (remembered until the subscriptions change)."""
+        route = self._routes.get(key)
+        if route is None:
+            with self._lock:
+                route = self._routes[key] = self._route(key)
+        return route.sinks
+
+    def _route(self, key: str) -> _Route:
+        _concrete(key)  # (publications are on concrete keys: checked once per key and subscription change)
+        matching = [(sink, owner.name) for expr, sink, owner in self._subs if key_intersects(expr, key)]
+        return _Route(tuple(s for s, _ in matching), tuple(n for _, n in matching))
 
     def _subscribe(self, expr: str, inbox: Sink[Received], owner: InMemoryBus) -> Callable[[], None]:
         entry = (expr, inbox, owner)
@@ -720,7 +753,9 @@ class InMemoryNetwork:
 
     def _put_live(self, inbox: Sink[LivelinessEvent], owner: InMemoryBus, event: LivelinessEvent) -> None:
         """A roster change, through the :attr:`deliver` hook when there is one (in order with the samples)."""
-        if self.deliver is None:
+        if self.ready is not None:
+            self.ready.append(((inbox,), event))
+        elif self.deliver is None:
             inbox.put(event)
         else:
             self.deliver(inbox, event, "", owner.name)
@@ -783,17 +818,25 @@ class InMemoryBus:
             self._handles.append(handle)
 
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
-        if self._closed:
-            raise BusClosedError(f"{self!r} is closed")
-        _concrete(key)
-        if type(payload) is bytes:
-            self._network._publish(key, payload, self)
-        elif isinstance(payload, bytearray | memoryview):
-            self._network._publish(key, bytes(payload), self)
-        elif self._network.objects:
-            self._network._publish(key, payload, self)
-        else:
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+        if type(payload) is not bytes:
+            payload = self._payload(payload)
+        self._network._publish(self, key, payload)  # (it checks the key, once per key and subscription)
+
+    def poster(self) -> Callable[[str, object], None]:
+        """``post(key, msg)``: publish a message object on the concrete ``key`` — what :meth:`publish` does with
+        an object, in one call (an in-process network, ``objects``, only)."""
+        if not self._network.objects:
+            raise TypeError(f"{self!r}: its network carries bytes only, not message objects")
+        return functools.partial(self._network._publish, self)
+
+    def _payload(self, payload: object) -> Any:
+        """What goes on the network for a payload that is not ``bytes``: its bytes, or (in-process) the
+        object itself."""
+        if isinstance(payload, bytearray | memoryview):
+            return bytes(payload)
+        if self._network.objects:
+            return payload
+        raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
 
     def subscribe(
         self, key_expr: str, *, capacity: int = DEFAULT_CAPACITY, sink: Channel[Received] | None = None

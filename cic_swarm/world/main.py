@@ -138,6 +138,7 @@ class World:
         self.limits = Limits(evaders=scenario.M, herders=scenario.N)
         endpoint.limits = self.limits
         self.plant = Plant(scenario)
+        self._init_steps(scenario)
         self._init_faults(scenario, endpoint)
         self.step_hook: Callable[[World], None] | None = None
         """Called after every integrated step (``sim`` schedules its process faults with it)."""
@@ -159,10 +160,7 @@ class World:
         self.mode = ""
         self.policy: WorldPolicy | None = None
         self.summary: dict[str, Any] | None = None
-        self._responded: set[int] = set()  # herders whose command came since the last tick
-        self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
-        self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
-        self._tick_sent = 0.0
+        self.done = False  # the run is over, its verdict in summary (an attribute: read for every message)
         self._start: Start | None = None
         self._start_deadline = self.clock.now() + config.start_timeout_s
         self._next_status = self.clock.now()
@@ -170,10 +168,21 @@ class World:
         self._progress_every = max(1, self.K // 100)
         self._truth_every = max(1, round(TRUTH_EVERY_S / self.dt))
         self._truth_key = self.keys.world_truth
-        self._tick_now: Tick | None = None
         # a 'done' stop it did not send, commands for steps no plan reaches (plus 1 s of its own lateness)
         reach = 2 * max(self.plant.round_every, 1) + 2 + math.ceil(1.0 / self.dt)
         endpoint.add_check(WorldGuard(self, reach))
+
+    def _init_steps(self, scenario: Scenario) -> None:
+        """The state of the open step (what each message of a step reads)."""
+        self.k = self.plant.k  # the open step (the plant's, kept here as it moves: read for every message)
+        self._still = (np.zeros(2),) * scenario.N  # every herder's u̇ until its command says otherwise
+        self._responded: set[int] = set()  # herders whose command came since the last tick
+        self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
+        self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
+        self._tick_sent = 0.0
+        self._tick_now: Tick | None = None
+        self._refs: tuple[int, Array, Array] | None = None  # step k's references, as recorded (record_truth)
+        self._lacking: int | None = None  # a live herder complete() last found without a command
 
     def _init_faults(self, scenario: Scenario, endpoint: Endpoint) -> None:
         """The scenario's fault model: the world's own fault layer (commands; it observes the pairs as sent),
@@ -202,16 +211,8 @@ class World:
         }
 
     # -- the reactor ------------------------------------------------------------------------------------
-    @property
-    def done(self) -> bool:
-        return self.summary is not None
-
     def handle(self, event: Event) -> None:
-        if isinstance(event, LivelinessEvent):
-            self._on_liveness(event)
-        elif isinstance(event, Lost):
-            self._on_lost(event)
-        else:
+        if type(event) is tuple or not isinstance(event, LivelinessEvent | Lost):
             msg = event[1]
             kind = type(msg)
             if kind in _FROM_HERDERS:
@@ -219,6 +220,10 @@ class World:
             react = self._reactions.get(kind)
             if react is not None:
                 react(msg)
+        elif isinstance(event, LivelinessEvent):
+            self._on_liveness(event)
+        else:
+            self._on_lost(event)
         if self.policy is not None and not self.done:
             self.policy.on_input(self)
 
@@ -315,26 +320,29 @@ class World:
         """File a command's steps (its own and its plan's) from the open step on; count latency (from the
         last tick to each herder's next command) and lateness. A command that starts before the open step
         arrived late: it is counted, and only its rows from the open step on are kept."""
-        k = self.plant.k
-        if self._last_msg.get(c.herder) is c:
+        k, h, ck, count = self.plant.k, c.herder, c.k, self.count
+        if self._last_msg.get(h) is c:
             return  # the same message again: the fault layer's duplicate (not sent twice, not counted)
-        self._last_msg[c.herder] = c
-        if c.herder not in self.live and not self._rejoins(c):
+        self._last_msg[h] = c
+        if h not in self.live and not self._rejoins(c):
             return
-        if c.k < k:
-            self.count.late_commands += 1
+        if ck < k:
+            count.late_commands += 1
         else:
-            self.count.messages += 1
-        if c.herder not in self._responded:  # the herder's first command since the last tick
-            self._responded.add(c.herder)
-            self.count.lateness_ms.append((self.clock.now() - self._tick_sent) * 1e3)
-        plan = self.plans.setdefault(c.herder, {})
-        plan[c.k] = c.udot
+            count.messages += 1
+        if h not in self._responded:  # the herder's first command since the last tick
+            self._responded.add(h)
+            count.lateness_ms.append((self.clock.now() - self._tick_sent) * 1e3)
+        plan = self.plans.get(h)
+        if plan is None:
+            plan = self.plans[h] = {}
+        plan[ck] = c.udot
         if len(c.plan):
-            for j, row in enumerate(c.plan, start=c.k + 1):
+            for j, row in enumerate(c.plan, start=ck + 1):
                 plan[j] = row
-        for j in range(c.k, k):
-            plan.pop(j, None)
+        if ck < k:
+            for j in range(ck, k):
+                plan.pop(j, None)
 
     def _rejoins(self, c: Command) -> bool:
         """A command of a herder of the run that is not live (lost, frozen, restarted): it is back in the loop,
@@ -425,10 +433,6 @@ class World:
             self.round_statuses.setdefault(st.k, {})[st.herder] = st  # late ones too (realtime)
 
     # -- the step logic the mode sequences (runtime.modes.WorldSteps) -------------------------------------
-    @property
-    def k(self) -> int:
-        return self.plant.k
-
     def now(self) -> float:
         return self.clock.now()
 
@@ -443,13 +447,21 @@ class World:
         """Record step k's truth for the verdict, and publish it on ``world/truth`` every
         :data:`TRUTH_EVERY_S` of simulated time (and at the last step) for monitors and recorders."""
         p = self.plant
-        self.rec.record(p.k, p.x, p.u, p.goal)
+        outputs = self.rec.record(p.k, p.x, p.u, p.goal)
+        if p.goal.kind == "individual":  # its references at step k, for the tick (x* and ẋ* of each evader)
+            self._refs = (p.k, outputs[1], outputs[2])
         if p.k % self._truth_every == 0 or p.k == self.K:
             self.ep.publish(self._truth_key, self._tick())  # monitoring: not counted in comm.messages
 
     def covered(self, k: int) -> bool:
         """Whether every live (or awaited) herder's command for step k is in."""
-        return all(k in self.plans.get(i, ()) for i in self.live | self.awaited)
+        plans = self.plans
+        for herders in (self.live, self.awaited):
+            for i in herders:
+                plan = plans.get(i)
+                if plan is None or k not in plan:
+                    return False
+        return True
 
     def _lacks(self, i: int, k: int, statuses: dict[int, HerderStatus] | None) -> bool:
         """Whether herder i's command for step k (k < K), or its status of round k, is still missing
@@ -466,13 +478,19 @@ class World:
 
     def complete(self, k: int) -> bool:
         """Whether :meth:`waiting_for` is empty, without building the set (it runs for every event)."""
-        if not self.awaited and not self.is_round(k) and k < self.K:  # the common case, in one loop
-            plans = self.plans
-            for i in self.live:
-                plan = plans.get(i)
+        if not self.awaited and k < self.K and (self.erec is None or not self.plant.is_round(k)):
+            plans, hint = self.plans, self._lacking  # the common case, in one loop
+            if hint is not None and hint in self.live:  # the herder found missing last: still missing?
+                plan = plans.get(hint)
                 if plan is None or k not in plan:
                     return False
-            return True
+            lacking = None
+            for i in self.live:  # (the last one missing is the likeliest to be missing at the next call)
+                plan = plans.get(i)
+                if plan is None or k not in plan:
+                    lacking = i
+            self._lacking = lacking
+            return lacking is None
         statuses = self._statuses_due(k)
         if self.awaited:
             return not any(self._lacks(i, k, statuses) for i in self.live | self.awaited)
@@ -482,7 +500,8 @@ class World:
         """The truth of the open step as a Tick, built once per step (the tick and ``world/truth`` share it)."""
         p, tick = self.plant, self._tick_now
         if tick is None or tick.k != p.k:
-            x_ref, xd = self._refs_at(p.t)
+            refs = self._refs
+            x_ref, xd = (refs[1], refs[2]) if refs is not None and refs[0] == p.k else self._refs_at(p.t)
             tick = Tick.trusted(run=self.cfg.run, k=p.k, t=float(p.t), x=p.x, u=p.u, x_ref=x_ref, xdot_ref=xd)
             self._tick_now = tick
         return tick
@@ -528,15 +547,18 @@ class World:
     def integrate(self) -> None:
         """Integrate step k with every live herder's command for it (a missing one reuses its last)."""
         k = self.plant.k
-        udot = np.zeros((self.sc.N, 2))
+        rows = list(self._still)  # lost herders (and never-heard ones) stand still
+        plans, last = self.plans, self.last_cmd
         for i in self.live:
-            c = self.plans.get(i, {}).pop(k, None)
+            plan = plans.get(i)
+            c = None if plan is None else plan.pop(k, None)
             if c is None:
-                c = self.last_cmd.get(i)
+                c = last.get(i)
             if c is not None:
-                udot[i] = c
-                self.last_cmd[i] = c
-        self.plant.step(udot)  # lost herders (and never-heard ones) stand still
+                rows[i] = c
+                last[i] = c
+        self.plant.step(np.array(rows, dtype=np.float64))
+        self.k = self.plant.k
         if self.step_hook is not None:
             self.step_hook(self)
         while self._comebacks and self.plant.t >= self._comebacks[0][0] - 1e-9:
@@ -546,13 +568,14 @@ class World:
         due = bool(self._fault_times) and self.plant.t >= self._fault_times[0] - 1e-9
         while self._fault_times and self.plant.t >= self._fault_times[0] - 1e-9:
             self._fault_times.pop(0)
-        self._status("running", force=due)
+        if due or self.clock.now() >= self._next_status:
+            self._status("running", force=due)
         if self.progress is not None and k % self._progress_every == 0:
             self.progress(k, self.K)
 
     def close_round(self, k: int) -> None:
         """Record the herders' posteriors of round tick k (whatever statuses came for it) against its truth."""
-        statuses = self.round_statuses.pop(k, {})
+        statuses = self.round_statuses.pop(k, None)
         if self.erec is None or not statuses:
             return
         ids = np.array(sorted(statuses))
@@ -587,7 +610,7 @@ class World:
             "success" if summary["success"] else "failed",
             summary["final_error_max_m"],
         )
-        self.summary = summary
+        self.summary, self.done = summary, True
 
     def write_partial(self) -> dict[str, Any] | None:
         """After an interrupt: the summary of the ticks recorded so far (``"complete": false``, the simulated
@@ -635,13 +658,10 @@ class World:
                 "missed_commands": c.missed_commands,
                 "late_commands": c.late_commands,
                 "skipped_ticks": c.skipped_ticks,
-                "command_latency_ms_p50": _pct(c.lateness_ms, 50),
-                "command_latency_ms_p99": _pct(c.lateness_ms, 99),
-                "tick_lateness_ms_p50": _pct(c.tick_lateness_ms, 50),
-                "tick_lateness_ms_p99": _pct(c.tick_lateness_ms, 99),
+                **_percentiles("command_latency_ms", c.lateness_ms),
+                **_percentiles("tick_lateness_ms", c.tick_lateness_ms),
                 "missed_rounds": sum(self.agent_missed_rounds.values()),
-                "gossip_age_ms_p50": _pct(c.gossip_age_ms, 50),
-                "gossip_age_ms_p99": _pct(c.gossip_age_ms, 99),
+                **_percentiles("gossip_age_ms", c.gossip_age_ms),
             },
         }
         events = sorted(self.events + self._scheduled_events(), key=lambda e: e["t"])
@@ -719,8 +739,12 @@ def _fusion_record(st: HerderStatus) -> FusionRecord:
     return FusionRecord(gap=st.gap, support=support, solve_ms=st.solve_ms, neighbours=len(st.neighbours))
 
 
-def _pct(v: list[float], q: float) -> float | None:
-    return float(np.percentile(v, q)) if v else None
+def _percentiles(name: str, v: list[float]) -> dict[str, float | None]:
+    """``{name}_p50`` and ``{name}_p99`` of ``v`` (None if empty), from one array."""
+    if not v:
+        return {f"{name}_p50": None, f"{name}_p99": None}
+    p50, p99 = np.percentile(np.asarray(v), [50, 99])
+    return {f"{name}_p50": float(p50), f"{name}_p99": float(p99)}
 
 
 def subscribe(endpoint: Endpoint) -> None:

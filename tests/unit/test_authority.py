@@ -16,6 +16,7 @@ from cic_swarm.transport.bus import InMemoryNetwork, LivelinessEvent
 from cic_swarm.transport.keys import FAMILIES, PUBLISHERS, Keys
 from cic_swarm.transport.messages import (
     Command,
+    HerderStatus,
     Info,
     Limits,
     Measurement,
@@ -96,6 +97,31 @@ def test_the_endpoint_applies_authority_to_objects_too() -> None:
     assert ep.rejected == {"identity": 1}
 
 
+def test_objects_after_a_genuine_one_on_the_same_key_are_checked_as_the_first() -> None:
+    """The endpoint remembers what passed on a key (to decide the next object at once): a genuine command
+    first does not let a forgery on the same key through — another herder, run or type is still rejected."""
+    net = InMemoryNetwork(objects=True)
+    ep = Endpoint(net.bus("world"), "r", VirtualClock(), limits=Limits(evaders=M, herders=N))
+    ep.subscribe(K.herders("cmd"), Command, HerderStatus)
+    forger = net.bus("forger")
+    genuine = Command(run="r", k=0, herder=2, udot=np.zeros(2))
+    status = HerderStatus(
+        run="r", k=0, herder=2, x_hat=np.zeros((M, 2)), u_hat=np.zeros((N, 2)), trace_P=0.0,
+        lam=np.zeros(0), neighbours=(), gap=0.0, solve_ms=0.0, rejected=0,
+    )  # fmt: skip
+    for msg in (
+        genuine,
+        Command(run="r", k=1, herder=0, udot=np.zeros(2)),  # herder 0 on herder 2's key
+        Command(run="other", k=1, herder=2, udot=np.zeros(2)),  # another run
+        status,  # a status on a command key (the subscription takes both types)
+        genuine,
+    ):
+        forger.publish(K.herder_cmd(2), msg)  # type: ignore[arg-type]
+    got = [ep.try_next() for _ in range(3)]
+    assert [e[1] for e in got if isinstance(e, tuple)] == [genuine, genuine] and got[2] is None
+    assert ep.rejected == {"identity": 1, "run": 1, "type": 1}
+
+
 # -- plausibility: what the world can have sent ------------------------------------------------------------
 @dataclass
 class FakeAgent:
@@ -115,6 +141,24 @@ def guard(mode: str | None = "lockstep") -> tuple[AgentGuard, FakeAgent]:
         start = Start(run="r", mode=mode, t0=agent.clock.wall(), herders=[0, 1, 2])
         assert g(K.ctl_start, start) is None
     return g, agent
+
+
+def test_a_guard_finds_each_event_types_rule_once_and_a_subclass_follows_its_base() -> None:
+    """The endpoint calls a guard's rule for an event's type directly (found once per type): the same verdict
+    as calling the guard; a subclass of a message follows its base's rule; a type with no rule passes."""
+
+    class LateTick(Tick):
+        pass
+
+    g, _a = guard("lockstep")
+    far = tick(2990)
+    late = LateTick(run="r", k=2990, t=29.9, x=far.x, u=far.u, x_ref=far.x_ref, xdot_ref=far.xdot_ref)
+    rule = g.rule_for(LateTick)
+    assert rule is not None and rule is g.rule_for(Tick)
+    error = rule(K.world_tick, late)
+    assert error is not None and error.reason == "implausible"
+    command = Command(run="r", k=0, herder=1, udot=np.zeros(2))
+    assert g.rule_for(Command) is None and g(K.herder_cmd(1), command) is None
 
 
 def test_lockstep_a_tick_far_ahead_is_implausible_and_the_next_genuine_one_passes() -> None:

@@ -1544,7 +1544,9 @@ def codkf_round_qn(
     rtol: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, int, int]:
     """:func:`codkf_round` with the fusion by quasi-Newton (:func:`fusion_quasi_newton` from the warm start or
-    from :func:`fusion_start`'s cold start): the runs' round from :data:`QUASI_NEWTON_MIN_DIM` on."""
+    from :func:`fusion_start`'s cold start): the runs' round from :data:`QUASI_NEWTON_MIN_DIM` on. Its lines
+    repeat :func:`codkf_round`'s with the other solver on purpose: one kernel per solver, so that a run compiles
+    only the one it uses (one kernel with both would compile both)."""
     label, reps, count, w0 = _groups(S, w_start, rtol)
     m = reps.shape[0]
     w, iterations, value, gap, status = np.ones(1), 0, 0.0, 0.0, 0  # one group: λ uniform

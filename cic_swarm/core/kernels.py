@@ -15,7 +15,7 @@ amplitude a (0 = no saturation) and the cohesion (c, c_r, c_a) with ``has_cohesi
 Compilation: each public kernel has an explicit signature (:data:`SIGNATURES`) and is compiled for it — or
 loaded from numba's cache — by :func:`prepare`, not at import: a run prepares the kernels it uses before it starts
 (:meth:`cic_swarm.core.backend.FastCore.prepare`), so a fresh install compiles only those (the default CIC run
-needs 5 of the 20). ``cache=True`` writes the machine code next to this file (``__pycache__``) or, where the
+needs 5 of the 18). ``cache=True`` writes the machine code next to this file (``__pycache__``) or, where the
 package directory is read-only, under ``NUMBA_CACHE_DIR`` or the user's cache directory (numba's rule); a process
 that finds it loads it in milliseconds instead of compiling.
 """

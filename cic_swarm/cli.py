@@ -509,7 +509,7 @@ def certs(
     run: Annotated[
         str | None, typer.Option("--run", help="The run id the access control is for (default: any run).")
     ] = None,
-    days: Annotated[float, typer.Option("--days", help="How long the certificates are valid [d].")] = 30.0,
+    days: Annotated[float, typer.Option("--days", help="How long the certificates are valid \\[d].")] = 30.0,
     force: Annotated[
         bool, typer.Option("--force", help="Replace certificates already in DIRECTORY.")
     ] = False,
@@ -567,7 +567,7 @@ def up(
         ),
     ] = False,
     roster_timeout: Annotated[
-        float, typer.Option(min=0.0, help="How long to wait for every process to join [s].")
+        float, typer.Option(min=0.0, help="How long to wait for every process to join \\[s].")
     ] = 60.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
     record: RecordOpt = None,
@@ -676,7 +676,7 @@ def world(
     ] = False,
     mode: ModeOpt = ModeName.lockstep,
     start_timeout: Annotated[
-        float, typer.Option(min=0.0, help="How long to wait for the start [s].")
+        float, typer.Option(min=0.0, help="How long to wait for the start \\[s].")
     ] = 300.0,
     record_to: Annotated[
         Path | None,
@@ -738,7 +738,7 @@ def agent(
     multicast: MulticastOpt = False,
     seed: SeedOpt = None,
     join_timeout: Annotated[
-        float, typer.Option(min=0.0, help="How long to wait for the world and the start [s].")
+        float, typer.Option(min=0.0, help="How long to wait for the world and the start \\[s].")
     ] = 300.0,
 ) -> None:
     """One herder process: fetches the scenario from the world, estimates, fuses, runs IC, commands itself."""
@@ -808,7 +808,7 @@ def list_cmd(
     listen_for: Annotated[
         float,
         typer.Option(
-            "--for", min=0.0, help="How long to listen for statuses [s] (world: 4 Hz, herders: ≥ 10 Hz)."
+            "--for", min=0.0, help="How long to listen for statuses \\[s] (world: 4 Hz, herders: ≥ 10 Hz)."
         ),
     ] = 0.6,
     as_json: JsonOpt = False,
@@ -839,7 +839,7 @@ def echo(
     zenoh_config: ZenohConfOpt = None,
     tls: TlsOpt = None,
     count: Annotated[int, typer.Option(min=0, help="Stop after this many messages (0 = no limit).")] = 0,
-    timeout: Annotated[float, typer.Option(min=0.0, help="Stop after this long [s] (0 = no limit).")] = 0.0,
+    timeout: Annotated[float, typer.Option(min=0.0, help="Stop after this long \\[s] (0 = no limit).")] = 0.0,
 ) -> None:
     """Print every message on KEY as one JSON line (decoded and validated; bad ones are reported)."""
     from cic_swarm.monitor import echo_lines
@@ -860,8 +860,10 @@ def hz(
     connect: MonitorConnect,
     zenoh_config: ZenohConfOpt = None,
     tls: TlsOpt = None,
-    window: Annotated[float, typer.Option(min=0.01, help="Averaging window [s].")] = 1.0,
-    duration: Annotated[float, typer.Option(min=0.0, help="Stop after this long [s] (0 = no limit).")] = 0.0,
+    window: Annotated[float, typer.Option(min=0.01, help="Averaging window \\[s].")] = 1.0,
+    duration: Annotated[
+        float, typer.Option(min=0.0, help="Stop after this long \\[s] (0 = no limit).")
+    ] = 0.0,
 ) -> None:
     """Message rate and size on KEY, every window."""
     from cic_swarm.monitor import rate_lines
@@ -904,7 +906,9 @@ def bench_fusion(
         Objective, typer.Option(help="The fusion objective (co-dkf.md §4).")
     ] = Objective.trace_cov,
     seed: Annotated[int, typer.Option(min=0, help="Seed of the random problems (an integer ≥ 0).")] = 0,
-    time_budget: Annotated[float, typer.Option(min=0.0, help="CVXPY wall-clock budget per cell [s].")] = 60.0,
+    time_budget: Annotated[
+        float, typer.Option(min=0.0, help="CVXPY wall-clock budget per cell \\[s].")
+    ] = 60.0,
     memory_budget: Annotated[int, typer.Option(min=64, help="CVXPY address-space budget [MiB].")] = 4096,
 ) -> None:
     """Fast fusion solver vs the CVXPY/Clarabel SDP on the same problems: time, ratio, objective difference, gap."""
@@ -958,7 +962,7 @@ def bench_dkf(
 @bench_app.command("runtime")
 def bench_runtime(
     herders: Annotated[str, typer.Option(help="Comma-separated herder counts.")] = "3,5,10",
-    duration: Annotated[float, typer.Option(min=0.5, help="Simulated time per run [s].")] = 10.0,
+    duration: Annotated[float, typer.Option(min=0.5, help="Simulated time per run \\[s].")] = 10.0,
     repeat: Annotated[
         int, typer.Option(min=1, help="Timed runs per mode and herder count; the median run is reported.")
     ] = 1,
@@ -969,7 +973,7 @@ def bench_runtime(
         int | None, typer.Option(min=1, help="Evaders of the ring (default: as many as herders).")
     ] = None,
     core: Annotated[
-        str, typer.Option(help="Comma-separated [core] backends, one row each: fast, reference.")
+        str, typer.Option(help="Comma-separated \\[core] backends, one row each: fast, reference.")
     ] = "fast",
 ) -> None:
     """sim vs lockstep `up` (wall time, ratio, messages and bytes per second) and realtime lateness, 3/5/10 herders."""
@@ -1014,7 +1018,7 @@ def record(
     run: RunOpt,
     output: Annotated[Path, typer.Option("--output", "-o", help="The MCAP file to write.")],
     duration: Annotated[
-        float, typer.Option(min=0.0, help="How long to record [s] (0: to the run's end, or Ctrl-C).")
+        float, typer.Option(min=0.0, help="How long to record \\[s] (0: to the run's end, or Ctrl-C).")
     ] = 0.0,
     zenoh_config: ZenohConfOpt = None,
     tls: TlsOpt = None,
@@ -1087,7 +1091,9 @@ def view(
     host: Annotated[
         str, typer.Option(help="Address to serve on (0.0.0.0: reachable from other machines).")
     ] = "127.0.0.1",
-    duration: Annotated[float, typer.Option(min=0.0, help="How long to serve [s] (0: until Ctrl-C).")] = 0.0,
+    duration: Annotated[
+        float, typer.Option(min=0.0, help="How long to serve \\[s] (0: until Ctrl-C).")
+    ] = 0.0,
     zenoh_config: ZenohConfOpt = None,
     tls: TlsOpt = None,
 ) -> None:
@@ -1253,7 +1259,7 @@ def bench_local(
     rings: Annotated[
         str, typer.Option(help="Comma-separated rings NxM: N herders, M evaders (cic_ring_scenario).")
     ] = "20x10",
-    duration: Annotated[float, typer.Option(min=0.2, help="Simulated time per run [s].")] = 30.0,
+    duration: Annotated[float, typer.Option(min=0.2, help="Simulated time per run \\[s].")] = 30.0,
     seeds: Annotated[str, typer.Option(help="Comma-separated scenario seeds; both scopes run each.")] = "0",
     json_out: Annotated[Path | None, typer.Option("--json", help="Write the rows (JSON) here.")] = None,
 ) -> None:
@@ -1270,7 +1276,7 @@ def bench_local(
 def bench_scale(
     herders: Annotated[str, typer.Option(help="Comma-separated herder counts N.")] = "3,5,10,20",
     evaders: Annotated[str, typer.Option(help="Comma-separated evader counts M.")] = "5,20,50",
-    duration: Annotated[float, typer.Option(min=0.2, help="Simulated time per cell [s].")] = 2.0,
+    duration: Annotated[float, typer.Option(min=0.2, help="Simulated time per cell \\[s].")] = 2.0,
     lockstep_up_to: Annotated[
         int, typer.Option(min=0, help="Also run lockstep `up` for cells with N ≤ this (0: none).")
     ] = 0,

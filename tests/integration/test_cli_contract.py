@@ -92,6 +92,20 @@ def test_every_option_has_help_and_every_float_option_its_unit() -> None:
             )
 
 
+def test_the_units_show_in_the_rendered_help() -> None:
+    """Rich reads a bracketed lower-case word as a style tag and drops it: the help must escape it (``\\[s]``),
+    else `--help` printed "Simulated time per run ." for "[s]" (found in session 9)."""
+    checked = 0
+    for command, param, _, opt in _options():
+        for token in re.findall(r"\\?\[[a-z#/@][^\[\]]*\]", opt.help or ""):
+            shown = token.removeprefix("\\")
+            r = runner.invoke(app, [*command.split(), "--help"], terminal_width=400)
+            assert r.exit_code == 0
+            assert shown in r.output, f"{command} --{param}: {shown!r} missing from its rendered help"
+            checked += 1
+    assert checked >= 10
+
+
 def test_list_documents_its_real_arguments() -> None:
     r = runner.invoke(app, ["list", "--help"], terminal_width=200)
     assert r.exit_code == 0

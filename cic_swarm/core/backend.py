@@ -322,6 +322,7 @@ class FastCore:
             self.fusion_derivatives,
             self.fusion_iteration,
             self.fusion_cold_start,
+            check=self.prior_stack,
         )
         """The fusion's evaluations, compiled, as the runs use them: exact Newton from the uniform λ below
         :data:`cic_swarm.core.kernels.QUASI_NEWTON_MIN_DIM`, quasi-Newton from the diagonal surrogate's optimum
@@ -334,6 +335,7 @@ class FastCore:
             self.fusion_derivatives,
             self.fusion_quasi_newton,
             self.fusion_start,
+            check=self.prior_stack,
         )
         """The quasi-Newton iteration at every dimension (what :attr:`newton` uses from
         ``QUASI_NEWTON_MIN_DIM`` on)."""
@@ -344,6 +346,7 @@ class FastCore:
             self.identical_groups,
             self.fusion_derivatives,
             self.fusion_newton,
+            check=self.prior_stack,
         )
         """The previous compiled fusion: exact Newton from the uniform λ (:func:`cic_swarm.core.kernels.fusion_newton`),
         kept as the yardstick of ``cic-swarm bench fusion``."""
@@ -529,6 +532,12 @@ class FastCore:
             return None
         kept = None if plan.keep_at < 0 else EstimateState(kxi, kP)
         return StretchResult(rows, EstimateState(xi, P), kept)
+
+    def prior_stack(self, S: Array) -> Array | None:
+        """:func:`cic_swarm.core.fusion._as_stack`'s checks compiled (:func:`cic_swarm.core.kernels.prior_stack`):
+        the symmetrised stack, or None where one fails (the reference's checks then name it)."""
+        out, ok = _call(self._k.prior_stack, S, fusion.SYMMETRY_RTOL)
+        return out if ok else None
 
     def identical_groups(self, S: Array) -> list[list[int]]:
         """:func:`cic_swarm.core.fusion._identical_groups` compiled (:func:`cic_swarm.core.kernels.identical_groups`)."""

@@ -81,6 +81,8 @@ Newton = Callable[
 """(S, objective, λ₀, gap_tol, max_iter, warm) → (λ, iterations, f, gap) or None (:attr:`NewtonKernels.newton`)."""
 Start = Callable[[NDArray[np.float64], str], NDArray[np.float64]]
 """(S, objective) → a cold start λ₀ (k,) on the simplex (:attr:`NewtonKernels.start`)."""
+StackCheck = Callable[[NDArray[np.float64]], "NDArray[np.float64] | None"]
+"""(k, d, d) float64 S → symmetrised S, or None where a check fails (:attr:`NewtonKernels.check`)."""
 
 _potrf = scipy.linalg.lapack.dpotrf
 """LAPACK dpotrf: the Cholesky factor of a symmetric positive definite matrix."""
@@ -123,8 +125,10 @@ class FusionResult:
 # validation
 
 
-def _as_stack(S_stack: ArrayLike) -> Array:
-    """Validate a (k, d, d) stack of symmetric positive definite matrices; return it symmetrised (a copy)."""
+def _as_stack(S_stack: ArrayLike, check: StackCheck | None = None) -> Array:
+    """Validate a (k, d, d) stack of symmetric positive definite matrices; return it symmetrised (a copy).
+    ``check``: the same checks compiled (:attr:`NewtonKernels.check`); where it fails, the checks below run
+    and name the failure."""
     try:
         S = np.array(S_stack, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -134,6 +138,8 @@ def _as_stack(S_stack: ArrayLike) -> Array:
     k, d, _ = S.shape
     if k < 1 or d < 1:
         raise FusionError(f"S_stack needs k >= 1 priors of dimension d >= 1, got shape {S.shape}")
+    if check is not None and (checked := check(S)) is not None:
+        return checked
     if not np.all(np.isfinite(S)):
         bad = int(np.flatnonzero(~np.all(np.isfinite(S.reshape(k, -1)), axis=1))[0])
         raise FusionError(f"S_stack[{bad}] has a non-finite entry (S_stack shape {S.shape})")
@@ -550,6 +556,9 @@ class NewtonKernels:
     start: Start | None = None
     """The cold start of :attr:`newton` over the distinct priors, (S, objective) → λ₀; None: the uniform λ
     (the reference's, and :func:`_newton`'s always)."""
+    check: StackCheck | None = None
+    """:func:`_as_stack`'s checks of a (k, d, d) float64 stack in one call, S → the symmetrised copy, or None
+    where one fails (:func:`_as_stack` then names it); None here: :func:`_as_stack`'s numpy checks."""
 
 
 REFERENCE_KERNELS = NewtonKernels()
@@ -668,7 +677,14 @@ def solve_fast(
         a malformed ``lam0`` (shape, non-finite) or a negative tolerance / iteration limit.
     """
     _check_objective(objective)
-    return _solve_fast(_as_stack(S_stack), objective, lam0, gap_tol, max_iter, kernels)
+    return _solve_fast(
+        _as_stack(S_stack, None if kernels is None else kernels.check),
+        objective,
+        lam0,
+        gap_tol,
+        max_iter,
+        kernels,
+    )
 
 
 def _solve_fast(
@@ -851,7 +867,7 @@ def fuse(
     _check_objective(objective)
     _check_solver(solver)
     if validate:
-        S = _as_stack(S_stack)
+        S = _as_stack(S_stack, None if kernels is None else kernels.check)
         k, d, _ = S.shape
         s = None if s_stack is None else _as_vectors(s_stack, k, d)
     else:  # trusted: already validated (see above); symmetrising an exactly symmetric S changes nothing

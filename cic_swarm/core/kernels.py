@@ -15,7 +15,7 @@ amplitude a (0 = no saturation) and the cohesion (c, c_r, c_a) with ``has_cohesi
 Compilation: each public kernel has an explicit signature (:data:`SIGNATURES`) and is compiled for it — or
 loaded from numba's cache — by :func:`prepare`, not at import: a run prepares the kernels it uses before it starts
 (:meth:`cic_swarm.core.backend.FastCore.prepare`), so a fresh install compiles only those (the default CIC run
-needs 5 of the 18). ``cache=True`` writes the machine code next to this file (``__pycache__``) or, where the
+needs 5 of the 19). ``cache=True`` writes the machine code next to this file (``__pycache__``) or, where the
 package directory is read-only, under ``NUMBA_CACHE_DIR`` or the user's cache directory (numba's rule); a process
 that finds it loads it in milliseconds instead of compiling.
 """
@@ -1298,6 +1298,32 @@ def herder_plan(
     if keep_at == steps:
         kept_xi, kept_P = cur_xi, cur_P
     return rows, cur_xi, cur_P, kept_xi, kept_P, 0
+
+
+@_kernel(_Tuple((_R3.copy(readonly=False), nt.boolean))(_R3, nt.float64))
+def prior_stack(S: np.ndarray, sym_rtol: float) -> tuple[np.ndarray, bool]:
+    """(0.5 (S_j + S_jᵀ) for each j, ok): :func:`cic_swarm.core.fusion._as_stack`'s checks in one pass —
+    every entry finite, max |S_j − S_jᵀ| ≤ sym_rtol · max |S_j|, each symmetrised S_j positive definite
+    (Cholesky). Not ok: the caller's checks name the failure."""
+    k, d, _ = S.shape
+    out = np.empty((k, d, d))
+    for j in range(k):
+        scale = 0.0
+        asym = 0.0
+        for a in range(d):
+            for b in range(d):
+                v = S[j, a, b]
+                if not math.isfinite(v):
+                    return out, False
+                scale = max(scale, abs(v))
+                asym = max(asym, abs(v - S[j, b, a]))
+                out[j, a, b] = 0.5 * (v + S[j, b, a])
+        if asym > sym_rtol * scale:
+            return out, False
+        _, pd = _cholesky(out[j])
+        if not pd:
+            return out, False
+    return out, True
 
 
 @_kernel(_I1.copy(readonly=False)(_R3, nt.float64))

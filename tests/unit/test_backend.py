@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -257,6 +258,35 @@ def test_fusion_value_off_the_cone_and_singular_fallbacks() -> None:
     H = np.zeros((2, 2))  # a singular KKT matrix: the reference's least-squares fallback
     g, lam = np.array([1.0, -1.0]), np.array([0.5, 0.5])
     assert np.array_equal(FAST.simplex_qp(H, g, lam), fusion._simplex_qp(H, g, lam))  # type: ignore[attr-defined]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**16), st.sampled_from([2, 12, 20]), st.integers(1, 6), st.floats(0.0, 1e-9))
+def test_the_compiled_stack_check_equals_the_reference(seed: int, d: int, k: int, skew: float) -> None:
+    """The priors' checks in one kernel: the same symmetrised stack, bit for bit, as fusion._as_stack."""
+    S = random_fusion_problems(seed, d, k, 1)[0] if k > 1 else random_fusion_problems(seed, d, 2, 1)[0][:1]
+    S = S + skew * np.triu(np.ones((d, d)))  # within the symmetry tolerance: accepted and symmetrised
+    got = FAST.prior_stack(S)  # type: ignore[attr-defined]
+    assert got is not None and np.array_equal(got, fusion._as_stack(S))  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda S: S.__setitem__((1, 0, 0), np.nan), r"S_stack\[1\] has a non-finite entry"),
+        (lambda S: S.__setitem__((2, 0, 1), S[2, 0, 1] + 1.0), r"S_stack\[2\] is not symmetric"),
+        (lambda S: S.__setitem__(1, -S[1]), r"S_stack\[1\] is not positive definite"),
+    ],
+)
+def test_a_bad_stack_raises_the_reference_error_through_the_compiled_check(edit: Any, message: str) -> None:
+    S = random_fusion_problems(3, 6, 3, 1)[0].copy()
+    edit(S)
+    assert FAST.prior_stack(S) is None  # type: ignore[attr-defined]
+    for kern in (FAST.newton, FAST.quasi_newton, None):  # type: ignore[attr-defined]
+        with pytest.raises(FusionError, match=message):
+            fusion.solve_fast(S, "trace_cov", kernels=kern)
+    with pytest.raises(FusionError, match=message):
+        fusion.fuse(S, None, "trace_cov", "fast", kernels=FAST.newton)  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize("name", ["paper-cic-5x5-inverse", "paper-cic-5x5-exponential"])

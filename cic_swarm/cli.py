@@ -332,9 +332,10 @@ def sim(
 ) -> None:
     """Run a scenario in one process (the reference run): progress, a verdict table, summary.json, timeseries.npz."""
 
+    from cic_swarm.corecache import ready
     from cic_swarm.report import exit_code, print_verdict
     from cic_swarm.sim import RunInterrupted, run_sim
-    from cic_swarm.supervisor import LOADING_CORE
+    from cic_swarm.supervisor import LOADING_CORE, compile_spawner
 
     def go() -> int:
         from cic_swarm.record.recorder import SimRecord
@@ -346,6 +347,7 @@ def sim(
         try:
             with _progress(quiet) as prog:
                 task = prog.add_task(f"sim {sc.name}", total=sc.steps, t=LOADING_CORE)
+                ready(sc, compile_spawner())
                 result = run_sim(
                     sc,
                     progress=lambda k, K: prog.update(task, completed=k, t=f"t = {k * sc.dt_s:6.1f} s"),
@@ -723,6 +725,30 @@ def world(
             f"{summary['final_error_max_m']:.3f} m; wrote {cfg.out_dir}/summary.json"
         )
         return exit_code(summary)
+
+    _guard(go)
+
+
+@app.command("compile-kernels", hidden=True)
+def compile_kernels(
+    names: Annotated[list[str], typer.Argument(help="Kernels of cic_swarm.core.kernels to compile.")],
+) -> None:
+    """Compile kernels into numba's cache and print where their entries are, as JSON (the second compiling
+    process of `up` and `sim` on a fresh install: cic_swarm.corecache)."""
+
+    def go() -> int:
+        import json
+
+        from cic_swarm.core import kernels
+        from cic_swarm.corecache import compile_and_report
+
+        bad = [n for n in names if n not in kernels.SIGNATURES]
+        if bad:
+            raise ConfigError(
+                f"not kernels: {', '.join(bad)} (one of {', '.join(sorted(kernels.SIGNATURES))})"
+            )
+        typer.echo(json.dumps(compile_and_report(names)))
+        return 0
 
     _guard(go)
 

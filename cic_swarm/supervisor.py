@@ -24,6 +24,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, Final
 
+from cic_swarm import corecache
+from cic_swarm.corecache import Spawn
 from cic_swarm.errors import DecodeError, RunError
 from cic_swarm.runtime.clock import Clock, WallClock
 from cic_swarm.runtime.modes import get_mode
@@ -58,6 +60,23 @@ def child_command(python: str, args: Sequence[str]) -> list[str]:
     relative scenario and output paths mean what they meant to the user.
     """
     return [python, "-P", "-m", "cic_swarm.cli", *args]
+
+
+def compile_spawner(python: str = sys.executable) -> Spawn:
+    """How :func:`cic_swarm.corecache.ready` starts its second compiling process: ``cic-swarm
+    compile-kernels NAMES`` as a child (:func:`child_command`, :func:`child_env`), its output piped."""
+
+    def spawn(names: Sequence[str], env: Mapping[str, str]) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            child_command(python, ["compile-kernels", *names]),
+            env=child_env(env),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.DEVNULL,
+            text=True,
+        )
+
+    return spawn
 
 
 def child_env(base: Mapping[str, str]) -> dict[str, str]:
@@ -224,11 +243,11 @@ class Supervisor:
 
     def start_children(self, progress: Progress | None = None) -> None:
         c = self.cfg
-        # Load the scenario's core here first: on a fresh install the compiled kernels are built once, in this
-        # process, and written to numba's cache, so that the children load them instead of each compiling.
+        # Load the scenario's core here first: on a fresh install the compiled kernels are built once, here and
+        # in one helper process, and written to numba's cache, so that the children load them.
         if progress:
             progress(0.0, c.scenario.duration_s, LOADING_CORE)
-        c.scenario.core_backend()
+        corecache.ready(c.scenario, compile_spawner(c.python))
         # the world applies the overrides and serves the scenario it runs: the agents fetch that one
         sets = [a for o in c.overrides for a in ("--set", o)]
         record = (

@@ -77,6 +77,11 @@ def _kernel(signature: object) -> Callable[[Callable[..., Any]], Any]:
     return register
 
 
+def prepared() -> frozenset[str]:
+    """The kernels :func:`prepare` has readied in this process."""
+    return frozenset(_PREPARED)
+
+
 def prepare(name: str) -> Any:
     """The kernel ``name`` compiled for its signature (or loaded from the cache; once per process), with further
     compilation disabled: a call whose arrays do not convert to the signature raises ``TypeError`` (numba's

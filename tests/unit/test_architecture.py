@@ -417,7 +417,8 @@ LAYERS: dict[str, tuple[str, ...]] = {
         "cic_swarm.world",
         "cic_swarm.record.recorder",
     ),  # reference run
-    "cic_swarm.supervisor": (*_INNER, "cic_swarm.world"),
+    "cic_swarm.supervisor": (*_INNER, "cic_swarm.world", "cic_swarm.corecache"),
+    "cic_swarm.corecache": ("cic_swarm.core", "cic_swarm.scenario"),  # readies the compiled core for a run
     # recordings: the recorder and derived channels over the transport; the report drives a World
     "cic_swarm.record": (
         *_INNER,

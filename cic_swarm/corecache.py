@@ -84,8 +84,11 @@ def _compile_beside(kernels: Any, first: Sequence[str], second: Sequence[str], s
         try:
             for name in first:
                 kernels.prepare(name)
-        finally:
-            out, err = _finish(child)
+        except BaseException:  # a Ctrl-C or a failure here: the child's work is moot, do not wait for it
+            child.kill()
+            child.communicate()
+            raise
+        out, err = _finish(child)
         if child.returncode != 0 or out is None:
             _log.warning(
                 "the second compiling process failed (exit %s): compiling here\n%s", child.returncode, err

@@ -120,3 +120,21 @@ def test_the_spawner_runs_the_hidden_compile_command() -> None:
     entries = json.loads(out)
     assert set(entries) == {"nees"} and entries["nees"]["files"][0].endswith(".nbi")
     assert corecache.cache_entries(kernels, ["nees"])["nees"]["files"][0] == entries["nees"]["files"][0]
+
+
+def test_an_interrupt_while_compiling_here_ends_the_second_process(monkeypatch: pytest.MonkeyPatch) -> None:
+    fake = _Fake("import time; time.sleep(600)")
+    started: list[subprocess.Popen[str]] = []
+
+    def spawn(names: Sequence[str], env: Mapping[str, str]) -> subprocess.Popen[str]:
+        started.append(fake(names, env))
+        return started[-1]
+
+    def interrupted(name: str) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(kernels, "prepare", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        corecache.ready(load_scenario("paper-cic-5x5-inverse"), spawn, cold=True)
+    (child,) = started
+    assert child.returncode is not None and child.returncode != 0  # killed, not waited for

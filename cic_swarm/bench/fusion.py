@@ -348,6 +348,9 @@ def run_fusion_bench(
     console = console if console is not None else Console(stderr=True)
     compiled = core_backend("fast")
     assert isinstance(compiled, FastCore)
+    warm = random_fusion_problems(seed, 2, 2, 1)[0]
+    for kern in (compiled.newton_previous, compiled.quasi_newton):  # untimed: the kernels' compile or load
+        solve_fast(warm, objective, kernels=kern)
     cells = [(d, k) for d in sorted(set(dims)) for k in sorted(set(neighbours))]
     exceeded: list[tuple[int, int]] = []
     rows: list[FusionBenchRow] = []

@@ -9,6 +9,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cvxpy
 import numpy as np
@@ -553,6 +554,36 @@ def test_bench_runs_and_compares(tmp_path: Path) -> None:
     render_fusion_table(rows, Console(file=table_out, width=240))
     assert "fast median" in table_out.getvalue() and "trace_cov" in table_out.getvalue()
     assert "previous / compiled" in table_out.getvalue()
+
+
+def test_bench_readies_the_compiled_kernels_before_it_times_them(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first compiled call of a process loads (or compiles) its kernels: never inside a timed call."""
+    import cic_swarm.bench.fusion as bench
+
+    clock_calls = itertools.count()
+    events: list[tuple[str, int]] = []
+    real = bench.solve_fast
+
+    def solve(S: Any, objective: str, **kw: Any) -> Any:
+        events.append(("compiled" if kw.get("kernels") is not None else "reference", next(clock_calls)))
+        return real(S, objective, **kw)
+
+    def clock() -> float:
+        events.append(("clock", next(clock_calls)))
+        return 0.0
+
+    monkeypatch.setattr(bench, "solve_fast", solve)
+    run_fusion_bench(
+        dims=(4,),
+        neighbours=(2,),
+        problems=1,
+        repeats=1,
+        console=Console(file=io.StringIO()),
+        clock=clock,
+        cvxpy_time_budget_s=0.01,
+    )
+    first_clock = next(i for i, (what, _) in enumerate(events) if what == "clock")
+    assert [what for what, _ in events[:first_clock]] == ["compiled", "compiled"]
 
 
 def test_bench_reports_timeouts_and_skips_larger_cells() -> None:

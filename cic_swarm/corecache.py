@@ -27,7 +27,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from cic_swarm.core.backend import CoreBackend, run_kernels
+from cic_swarm.core.backend import CoreBackend
 from cic_swarm.scenario import Scenario
 
 __all__ = ["SECOND_PROCESS", "Spawn", "adopt", "cache_entries", "compile_and_report", "ready"]
@@ -54,8 +54,7 @@ def ready(scenario: Scenario, spawn: Spawn, *, cold: bool | None = None) -> Core
         return scenario.core_backend()
     from cic_swarm.core import kernels
 
-    dim = 2 * (scenario.M + scenario.N)
-    names = run_kernels(dim, estimates=scenario.estimation is not None, stretch=scenario.fused_stretch)
+    names = scenario.run_kernels
     second = [n for n in names if n in SECOND_PROCESS]
     first = [n for n in names if n not in SECOND_PROCESS]
     if not second or not first:

@@ -24,7 +24,7 @@ from typing import Any, TypeVar
 import numpy as np
 import tomli_w
 
-from cic_swarm.core.backend import BACKENDS, CoreBackend, core_backend
+from cic_swarm.core.backend import BACKENDS, CoreBackend, core_backend, run_kernels
 from cic_swarm.core.control import ICGains, References
 from cic_swarm.core.faults import FAMILIES, FAULT_KINDS, FaultSpec, NetworkSpec
 from cic_swarm.core.herding import CentroidIC, Controller, ExactCentroidIC, Goal, IndividualIC
@@ -179,8 +179,16 @@ class Scenario:
         scenario's runs call every step ready (the fast core's kernels compiled or loaded: on a fresh install,
         the one-time compile happens here)."""
         core = core_backend(self.core)
-        core.prepare(2 * (self.M + self.N), estimates=self.estimation is not None, stretch=self.fused_stretch)
+        core.prepare(self.run_kernels)
         return core
+
+    @property
+    def run_kernels(self) -> tuple[str, ...]:
+        """The fast core's kernels this scenario's runs call every step or round
+        (:func:`cic_swarm.core.backend.run_kernels` of its state dimension and estimation)."""
+        return run_kernels(
+            2 * (self.M + self.N), estimates=self.estimation is not None, stretch=self.fused_stretch
+        )
 
     @property
     def fused_stretch(self) -> bool:

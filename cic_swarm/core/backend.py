@@ -128,11 +128,10 @@ class CoreBackend(Protocol):
         prediction, per step), or None: then the caller runs the steps one by one (the reference always)."""
         ...
 
-    def prepare(self, dim: int, *, estimates: bool, stretch: bool) -> None:
-        """Ready what a run of state dimension ``dim`` (2M + 2N) calls every step or round — herders that
-        ``estimates`` (planning each ``stretch`` in one :meth:`ic_plan` call, or step by step) or with perfect
-        information — before it starts (the fast core: compiles or loads its kernels; the reference: nothing).
-        What else a run may call (a fallback) is readied at its first use."""
+    def prepare(self, kernels: Sequence[str]) -> None:
+        """Ready what a run calls every step or round (:func:`run_kernels`) before it starts (the fast core:
+        compiles or loads those kernels; the reference: nothing). What else a run may call (a fallback) is
+        readied at its first use."""
         ...
 
 
@@ -168,7 +167,7 @@ class ReferenceCore:
 
     name: str = "reference"
 
-    def prepare(self, dim: int, *, estimates: bool, stretch: bool) -> None:
+    def prepare(self, kernels: Sequence[str]) -> None:
         return None
 
     def evader_velocity(self, model: HerdModel, x: Array, u: Array) -> Array:
@@ -613,9 +612,9 @@ class FastCore:
         out: Array = delta
         return out
 
-    def prepare(self, dim: int, *, estimates: bool, stretch: bool) -> None:
-        """Compile (or load) the kernels of :func:`run_kernels` now, so that a run does not at its first steps."""
-        for name in run_kernels(dim, estimates=estimates, stretch=stretch):
+    def prepare(self, kernels: Sequence[str]) -> None:
+        """Compile (or load) ``kernels`` (of :func:`run_kernels`) now, so that a run does not at its first steps."""
+        for name in kernels:
             getattr(self._k, name)
 
 

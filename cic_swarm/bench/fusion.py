@@ -182,9 +182,8 @@ def _cvxpy_worker(conn: Connection, problems: list[Array], objective: str, memor
         # (instead of failing) when it cannot allocate its first buffers
         importlib.import_module("cvxpy")
         scipy.linalg.cho_factor(np.eye(4) @ np.eye(4))
-        np.linalg.cholesky(
-            np.eye(4)[None]
-        )  # (numpy's own OpenBLAS too: the priors' check factorises with it)
+        # numpy's own OpenBLAS too: the priors' check (fusion._as_stack) factorises with it
+        np.linalg.cholesky(np.eye(4)[None])
         _soft, hard = resource.getrlimit(resource.RLIMIT_AS)
         limit = int(memory_budget_mb) * 2**20
         if hard != resource.RLIM_INFINITY:

@@ -245,8 +245,9 @@ def _sim_runs(
     clock: Callable[[], float], console: Console, cpu: Callable[[], float] = time.process_time
 ) -> list[dict[str, Any]]:
     """Whole ``sim`` runs of :data:`SIM_SCENARIOS` with each core, alternately (reference, fast, reference,
-    fast), after a short untimed run of each (:data:`_WARM_UP_S`): CPU time per simulated second of each (the median of its two runs), their ratio, the real-time
-    factor of the fast runs and the largest relative difference of the two summaries."""
+    fast), after a short untimed run of each (:data:`_WARM_UP_S`): CPU time per simulated second of each (the
+    median of its two runs), their ratio, the real-time factor of the fast runs and the largest relative
+    difference of the two summaries."""
     st = Table(
         title="cic-swarm sim: CPU per simulated second, numpy reference vs compiled core (alternately)"
     )

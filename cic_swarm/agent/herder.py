@@ -322,15 +322,14 @@ class HerderCore:
             return None
         if not isinstance(ctl, IndividualIC):
             return None
-        x_hat = self.est.split(self.M)[0]
-        refs = [ctl.goal.outputs(x_hat, t if j == k else j * self.dt)[1:] for j in range(k, k + steps)]
-        ff = None
-        if ctl.gains.feedforward:
-            ff = np.array([(ctl.gains.F1 * xd + xdd).reshape(-1) for _, xd, xdd in refs])
+        refs = ctl.goal.refs
+        assert refs is not None  # (an individual goal's)
+        x_ref, xd_ref, xdd_ref = refs.stretch([t] + [j * self.dt for j in range(k + 1, k + steps)])
+        ff = (ctl.gains.F1 * xd_ref + xdd_ref).reshape(steps, -1) if ctl.gains.feedforward else None
         plan = StretchPlan(
             self.est,
-            np.array([r[0] for r in refs]),
-            np.array([r[1] for r in refs]),
+            x_ref,
+            xd_ref,
             ff,
             self.i,
             self.dt,

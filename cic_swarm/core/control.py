@@ -15,6 +15,7 @@ which is how the exact-centroid controller (beyond the paper) is built by the ch
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,6 +105,18 @@ class References:
         xd[:, 0] = np.where(moving, self.v, 0.0)
         xd[:, 1] = np.where(moving, self.amplitude * self.w * np.cos(arg), 0.0)
         xdd[:, 1] = np.where(moving, -self.amplitude * self.w**2 * np.sin(arg), 0.0)
+        return x_ref, xd, xdd
+
+    def stretch(self, times: Sequence[float]) -> tuple[Array, Array, Array]:
+        """:meth:`at` at each of ``times``: x*, ẋ*, ẍ* as three (len(times), M, 2) arrays — for references
+        that stand still throughout (every time before the first switch), the static targets and zeros in
+        one step each instead of a call per time."""
+        if max(times) < self._first_move:  # type: ignore[attr-defined]
+            shape = (len(times), *self.target.shape)
+            zero = np.zeros(shape)
+            return np.ascontiguousarray(np.broadcast_to(self.target, shape)), zero, zero
+        at = [self.at(t) for t in times]
+        x_ref, xd, xdd = (np.array([a[i] for a in at]) for i in range(3))
         return x_ref, xd, xdd
 
 

@@ -59,6 +59,32 @@ def test_sinusoid_reference_is_continuous_and_consistent() -> None:
     np.testing.assert_array_equal(x1[1], [0.0, 0.0])
 
 
+def test_a_stretch_of_references_equals_them_time_by_time() -> None:
+    """References.stretch (a herder's plan of one round) is :meth:`References.at` at each time, to the bit:
+    standing still throughout (the static fast path), across the first switch, and moving."""
+    refs = References(
+        target=np.array([[1.0, 2.0], [0.5, -0.5]]),
+        start_s=np.array([0.35, np.inf]),
+        v=np.array([0.05, 0.0]),
+        amplitude=np.array([0.5, 0.0]),
+        w=np.array([0.1, 0.0]),
+        phase=np.array([0.3, 0.0]),
+    )
+    for t0 in (0.0, 0.3, 0.4):  # before the switch, across it, after it
+        times = [t0 + 0.01 * j for j in range(10)]
+        x_ref, xd, xdd = refs.stretch(times)
+        assert x_ref.shape == xd.shape == xdd.shape == (10, 2, 2)
+        assert x_ref.flags.c_contiguous
+        for j, t in enumerate(times):
+            want = refs.at(t)
+            for got, w in zip((x_ref[j], xd[j], xdd[j]), want, strict=True):
+                np.testing.assert_array_equal(got, w)
+    static = References.static(np.array([[1.0, 2.0]]))
+    x_ref, xd, _ = static.stretch([0.0, 0.01])
+    np.testing.assert_array_equal(x_ref, [[[1.0, 2.0]], [[1.0, 2.0]]])
+    np.testing.assert_array_equal(xd, np.zeros((2, 1, 2)))
+
+
 def test_split_groups_seeds_and_nearest() -> None:
     x = np.array([[0.0, 0.0], [0.1, 0.0], [5.0, 0.0], [5.1, 0.0]])
     g = split_groups(x, np.array([[-1.0, 0.0], [6.0, 0.0]]))

@@ -184,8 +184,9 @@ class HerderCore:
         measurement (indices (n,), z (n, 2))."""
         prior = self.est if prior is None else prior
         assert prior is not None and self.meas_model is not None
-        own = np.flatnonzero(np.asarray(indices) == self.M + self.i)
-        self._own_fix = np.asarray(z, dtype=float)[own[0]].copy() if own.size else None
+        listed = np.asarray(indices).tolist()  # (a few ids: a Python search beats numpy's per-call cost)
+        own = self.M + self.i
+        self._own_fix = np.asarray(z, dtype=float)[listed.index(own)].copy() if own in listed else None
         # the own estimate is finite and exactly symmetric (every step that makes it symmetrizes and checks it)
         return self.core.make_info_pair(prior, self.meas_model.information(indices, z), validate=False)
 
@@ -202,7 +203,7 @@ class HerderCore:
         if self._lam_prev:  # last round's λ; a newcomer starts at 1/k (Python floats: a handful of weights)
             prev = [self._lam_prev.get(j, 1.0 / len(ids)) for j in ids]
             total = sum(prev)
-            lam0 = np.array(prev) / total if total > 0 else None
+            lam0 = np.array([v / total for v in prev]) if total > 0 else None
         if self.problems is not None and len(ids) > 1:
             self.problems.append(np.stack([pairs[j].S for j in ids]))
         t0 = self.clock()
@@ -216,7 +217,7 @@ class HerderCore:
         )
         solve_ms = (self.clock() - t0) * 1e3
         self.fusion.append(FusionRecord(float(res.gap), int(res.support), solve_ms, len(ids)))
-        self._lam_prev = dict(zip(ids, (float(v) for v in res.lam), strict=True))
+        self._lam_prev = dict(zip(ids, res.lam.tolist(), strict=True))
         self.est = EstimateState(xi, P)
         return res
 

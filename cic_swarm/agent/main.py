@@ -605,7 +605,7 @@ class Agent:
         core = self.core
         if core.est is not None:
             x_hat, u_hat = core.est.split(core.M)
-            trace_p = float(np.trace(core.est.P))
+            trace_p = float(core.est.P.trace())
         else:
             x_hat, u_hat = truth
             trace_p = 0.0

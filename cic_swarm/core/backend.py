@@ -487,7 +487,8 @@ class FastCore:
 
     def nees(self, est: EstimateState, x: Array, u: Array) -> float:
         """One compiled call (:func:`cic_swarm.core.kernels.nees`); the reference's error when P is not PD."""
-        xf, uf = np.ravel(x), np.ravel(u)
+        xf = x.reshape(-1) if type(x) is np.ndarray else np.ravel(x)
+        uf = u.reshape(-1) if type(u) is np.ndarray else np.ravel(u)
         if xf.shape[0] + uf.shape[0] == est.xi.shape[0]:
             value, ok = _call(self._k.nees, est.xi, est.P, xf, uf)
             if ok:
@@ -658,31 +659,35 @@ def _fusion_order(pairs: Sequence[InfoPair], objective: str, ids: Sequence[int] 
     k = len(pairs)
     if k < 2 or objective not in ("trace_cov", "logdet"):
         return None
-    d = pairs[0].dim
-    if any(p.dim != d for p in pairs):
-        return None
-    order = list(range(k))
-    if ids is not None:
-        if len(ids) != k or len(set(ids)) != k:
+    d = pairs[0].c.shape[0]
+    for p in pairs:
+        if p.c.shape[0] != d:
             return None
-        order.sort(key=list(ids).__getitem__)
-    return order
+    if ids is None:
+        return list(range(k))
+    if len(ids) != k or len(set(ids)) != k:
+        return None
+    return sorted(range(k), key=list(ids).__getitem__)
 
 
 def _round_args(
     pairs: Sequence[InfoPair], objective: str, lam0: FloatArray | None, order: list[int]
 ) -> _RoundArgs | None:
     """The arguments of :func:`cic_swarm.core.kernels.codkf_round` (the priors in the fusion's ``order``), or
-    None where the reference is to run (a malformed ``lam0``)."""
+    None where the reference is to run (a malformed ``lam0``). (The k weights as Python floats: a handful of
+    numbers, where numpy's per-call cost is the whole cost.)"""
     k = len(pairs)
     warm = lam0 is not None
     if lam0 is None:
         w = np.zeros(k)
     else:
-        w = np.asarray(lam0, dtype=np.float64)
-        if w.shape != (k,) or not np.isfinite(w).all():
+        given = np.asarray(lam0, dtype=np.float64)
+        if given.shape != (k,):
             return None
-        w = w[order]
+        values = given.tolist()
+        if not all(math.isfinite(v) for v in values):
+            return None
+        w = np.array([values[j] for j in order])
     fused = [pairs[j] for j in order]
     return (
         np.array([p.S for p in fused]),
@@ -701,8 +706,11 @@ def _round_args(
 def _round_result(out: tuple[Any, ...], order: list[int]) -> tuple[Array, Array, FusionResult]:
     """(x̂, P̂, fusion) from :func:`cic_swarm.core.kernels.codkf_round`'s output, λ back in the pairs' order."""
     x_hat, P_hat, lam_f, S_star, s_star, value, gap, iterations, _ = out
-    lam = np.empty(len(order))
-    lam[order] = lam_f
+    fused = lam_f.tolist()
+    back = [0.0] * len(order)
+    for j, v in zip(order, fused, strict=True):
+        back[j] = v
+    lam = np.array(back)
     for arr in (lam, S_star, s_star):
         arr.setflags(write=False)
     res = FusionResult(
@@ -711,7 +719,7 @@ def _round_result(out: tuple[Any, ...], order: list[int]) -> tuple[Array, Array,
         s=s_star,
         objective=float(value),
         gap=float(gap),
-        support=int(np.count_nonzero(lam > fusion.SUPPORT_TOL)),
+        support=sum(1 for v in fused if v > fusion.SUPPORT_TOL),
         iterations=int(iterations),
         solver="fast",
     )

@@ -56,9 +56,10 @@ class MeasurementModel:
         return self._within_range(np.concatenate((x, u)), u[i])
 
     def _within_range(self, pos: Array, p: Array) -> IntArray:
-        dd = pos - p
-        dd2 = dd * dd
-        return np.flatnonzero(dd2[:, 0] + dd2[:, 1] <= self.sensing_radius_m**2)
+        px, py = p.tolist()  # (a handful of entities: Python floats, the same IEEE arithmetic as the arrays')
+        r2 = self.sensing_radius_m**2
+        near = [e for e, (x, y) in enumerate(pos.tolist()) if (x - px) * (x - px) + (y - py) * (y - py) <= r2]
+        return np.array(near, dtype=np.intp)
 
     def measure(self, i: int, x: Array, u: Array, rng: np.random.Generator) -> tuple[IntArray, Array]:
         """(indices (n,), z (n, 2)): noisy positions of the visible entities, z = p + N(0, R I₂)."""
@@ -75,7 +76,7 @@ class MeasurementModel:
         if indices.size:
             cols = (2 * np.asarray(indices)[:, None] + _XY).reshape(-1)  # coordinates 2e, 2e + 1 of entity e
             c[cols] = z.reshape(-1) / self.R
-            C[cols, cols] = 1.0 / self.R
+            C.flat[cols * (d + 1)] = 1.0 / self.R  # the diagonal entries (cols, cols)
         return c, C
 
 
@@ -189,7 +190,8 @@ def make_info_pair(est: EstimateState, meas_info: tuple[Array, Array], *, valida
 
 def neighbours(i: int, positions: dict[int, Array], comm_radius_m: float) -> list[int]:
     """J_i: herders whose reported position is within d_c of herder i's own (i included), ascending."""
-    xi, yi = (float(v) for v in positions[i])
+    own = positions[i]
+    xi, yi = own.tolist() if type(own) is np.ndarray else (float(v) for v in own)
     near = []
     for j, p in positions.items():  # (a handful of reporters: Python floats beat the arrays' overhead)
         pj = p.tolist() if type(p) is np.ndarray else [float(v) for v in p]

@@ -735,7 +735,7 @@ class World:
 
 
 def _fusion_record(st: HerderStatus) -> FusionRecord:
-    support = int(np.count_nonzero(np.asarray(st.lam) > SUPPORT_TOL))
+    support = sum(1 for v in np.asarray(st.lam).tolist() if v > SUPPORT_TOL)
     return FusionRecord(gap=st.gap, support=support, solve_ms=st.solve_ms, neighbours=len(st.neighbours))
 
 

@@ -82,6 +82,7 @@ class References:
         z.flags.writeable = False
         object.__setattr__(self, "_zero", z)
         object.__setattr__(self, "_first_move", float(np.min(self.start_s)) if self.start_s.size else np.inf)
+        object.__setattr__(self, "_still", {})  # stretch length → (x*, zeros), read-only (see stretch)
 
     def at(self, t: float) -> tuple[Array, Array, Array]:
         """Reference position, velocity and acceleration at time t: three (M, 2) arrays (do not modify).
@@ -108,13 +109,18 @@ class References:
         return x_ref, xd, xdd
 
     def stretch(self, times: Sequence[float]) -> tuple[Array, Array, Array]:
-        """:meth:`at` at each of ``times``: x*, ẋ*, ẍ* as three (len(times), M, 2) arrays — for references
-        that stand still throughout (every time before the first switch), the static targets and zeros in
-        one step each instead of a call per time."""
+        """:meth:`at` at each of ``times``: x*, ẋ*, ẍ* as three (len(times), M, 2) arrays (do not modify) —
+        for references that stand still throughout (every time before the first switch), the static targets
+        and zeros, made once per stretch length, instead of a call per time."""
         if max(times) < self._first_move:  # type: ignore[attr-defined]
-            shape = (len(times), *self.target.shape)
-            zero = np.zeros(shape)
-            return np.ascontiguousarray(np.broadcast_to(self.target, shape)), zero, zero
+            still = self._still.get(len(times))  # type: ignore[attr-defined]
+            if still is None:  # (the targets of a frozen dataclass never change: made once per length)
+                x_ref = np.repeat(self.target[np.newaxis], len(times), axis=0)
+                zero = np.zeros_like(x_ref)
+                for arr in (x_ref, zero):
+                    arr.flags.writeable = False
+                still = self._still[len(times)] = (x_ref, zero)  # type: ignore[attr-defined]
+            return still[0], still[1], still[1]
         at = [self.at(t) for t in times]
         x_ref, xd, xdd = (np.array([a[i] for a in at]) for i in range(3))
         return x_ref, xd, xdd

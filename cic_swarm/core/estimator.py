@@ -66,7 +66,7 @@ class MeasurementModel:
         every = np.concatenate((x, u))
         idx = self._within_range(every, u[i])
         pos = every[idx]
-        return idx, pos + rng.normal(0.0, np.sqrt(self.R), size=pos.shape)
+        return idx, pos + rng.normal(0.0, math.sqrt(self.R), size=pos.shape)
 
     def information(self, indices: IntArray, z: Array) -> tuple[Array, Array]:
         """c = Hᵀ R⁻¹ z (d,), C = Hᵀ R⁻¹ H (d, d) for a selection H of the listed entities (diagonal R)."""

@@ -206,9 +206,9 @@ class AgentGuard(RuleBook):
         lockstep = max(a.next_k, self._k_anchor) + 1
         if self._dropped or now - self._t_anchor >= c.min_cmd_timeout_s:
             lockstep = _UNBOUNDED
-        realtime = int((now - self._t0) / a.dt) + math.ceil(c.max_latency_s / a.dt)
         if self.mode == "lockstep":
             return lockstep + slack
+        realtime = int((now - self._t0) / a.dt) + math.ceil(c.max_latency_s / a.dt)
         if self.mode == "realtime":
             return realtime + slack
         return max(lockstep, realtime) + slack

@@ -83,6 +83,8 @@ def test_a_stretch_of_references_equals_them_time_by_time() -> None:
     x_ref, xd, _ = static.stretch([0.0, 0.01])
     np.testing.assert_array_equal(x_ref, [[[1.0, 2.0]], [[1.0, 2.0]]])
     np.testing.assert_array_equal(xd, np.zeros((2, 1, 2)))
+    assert not (x_ref.flags.writeable or xd.flags.writeable)  # made once per length, shared: read-only
+    assert static.stretch([0.5, 0.6])[0] is x_ref
 
 
 def test_split_groups_seeds_and_nearest() -> None:

@@ -453,7 +453,8 @@ class Agent:
         wanted = self.participants & self.alive
         if self.world_live is not None:
             wanted &= self.world_live
-        return wanted - {self.i}
+        wanted.discard(self.i)  # (a fresh set: changed in place)
+        return wanted
 
     def _expected(self, r: int) -> set[int]:
         """Whose pairs round r waits for: :meth:`_wanted` but for those the fault layer lost."""
@@ -469,8 +470,7 @@ class Agent:
             del self.meas[old]
 
     def _round_complete(self, p: PendingRound) -> bool:
-        got = self.pairs.get(p.r, {})
-        return all(j in got for j in self._expected(p.r))
+        return self._expected(p.r) <= self.pairs.get(p.r, {}).keys()
 
     def finish_round(self) -> tuple[int, float | None, float]:
         """Fuse what arrived for the open round on its prior (eq. 10); returns (round, NEES, gossip age ms)."""
@@ -497,7 +497,8 @@ class Agent:
         pairs = {j: v[0] for j, v in got.items() if j in self.participants or j == self.i}
         positions = {j: v[1] for j, v in got.items() if j in pairs}
         self.core.fuse(p.prior, pairs, positions)
-        log.debug("herder %d: round %d fused the pairs of %s", self.i, p.r, sorted(pairs))
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("herder %d: round %d fused the pairs of %s", self.i, p.r, sorted(pairs))
         age = max(max((v[2] - p.t_sent) * 1e3 for v in got.values()), 0.0)
         assert self.core.est is not None
         return p.r, self.core.core.nees(self.core.est, np.asarray(p.tick.x), np.asarray(p.tick.u)), float(age)

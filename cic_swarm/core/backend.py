@@ -352,15 +352,20 @@ class FastCore:
         self._packed: weakref.WeakKeyDictionary[HerdModel, tuple[tuple[Any, ...] | None]] = (
             weakref.WeakKeyDictionary()
         )
+        self._last_herd: tuple[HerdModel, tuple[Any, ...] | None] | None = None  # (the last one asked for)
 
     def __repr__(self) -> str:
         return "FastCore()"
 
     def _herd(self, model: HerdModel) -> tuple[Any, ...] | None:
+        last = self._last_herd
+        if last is not None and last[0] is model:  # (the one herd of a run, asked for at every step)
+            return last[1]
         entry = self._packed.get(model)
         if entry is None:
             packed = PackedHerd.of(model)
             entry = self._packed[model] = (None if packed is None else packed.args(),)
+        self._last_herd = (model, entry[0])
         return entry[0]
 
     def evader_velocity(self, model: HerdModel, x: Array, u: Array) -> Array:

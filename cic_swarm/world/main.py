@@ -578,11 +578,11 @@ class World:
         statuses = self.round_statuses.pop(k, None)
         if self.erec is None or not statuses:
             return
-        ids = np.array(sorted(statuses))
-        xi = np.stack([stack(statuses[i].x_hat, statuses[i].u_hat) for i in ids])
-        nees_row = np.array([np.nan if statuses[i].nees is None else statuses[i].nees for i in ids])
-        self.erec.record(k, xi, self.rec.x[k], self.rec.u[k], ids, nees=nees_row)
-        self.fusion.extend(_fusion_record(statuses[i]) for i in ids)
+        order = sorted(statuses)  # (Python ints: numpy integers are slow dictionary keys)
+        xi = np.stack([stack(statuses[i].x_hat, statuses[i].u_hat) for i in order])
+        nees_row = np.array([np.nan if statuses[i].nees is None else statuses[i].nees for i in order])
+        self.erec.record(k, xi, self.rec.x[k], self.rec.u[k], np.array(order), nees=nees_row)
+        self.fusion.extend(_fusion_record(statuses[i]) for i in order)
 
     def close_all_rounds(self) -> None:
         for k in sorted(self.round_statuses):

@@ -41,6 +41,9 @@ TIMING_KEYS = frozenset({"wall_time_s", "real_time_factor", "runtime", "fusion"}
 _WARM_UP_S = 1.0
 """Simulated seconds of the untimed run of each core before a scenario's timed runs: without it the first timed
 run of the fast core carried the kernels' compile (a 0.23× "speed-up" was printed so, session 9)."""
+_TIMED_RUNS = 3
+"""Timed runs of each core per scenario, alternately; the median is reported (of two, the median was their mean:
+one disturbed run — a second of the machine's load — moved the ratio by 10–15 %, session 10)."""
 
 
 def fd_jacobians(model: HerdModel, x: Array, u: Array, eps: float = 1e-6) -> tuple[Array, Array, Array]:
@@ -245,8 +248,8 @@ def _sim_runs(
     clock: Callable[[], float], console: Console, cpu: Callable[[], float] = time.process_time
 ) -> list[dict[str, Any]]:
     """Whole ``sim`` runs of :data:`SIM_SCENARIOS` with each core, alternately (reference, fast, reference,
-    fast), after a short untimed run of each (:data:`_WARM_UP_S`): CPU time per simulated second of each (the
-    median of its two runs), their ratio, the real-time factor of the fast runs and the largest relative
+    fast, …), after a short untimed run of each (:data:`_WARM_UP_S`): CPU time per simulated second of each
+    (the median of its :data:`_TIMED_RUNS` runs), their ratio, the real-time factor of the fast runs and the largest relative
     difference of the two summaries."""
     st = Table(
         title="cic-swarm sim: CPU per simulated second, numpy reference vs compiled core (alternately)"
@@ -269,7 +272,7 @@ def _sim_runs(
         summaries: dict[str, dict[str, Any]] = {}
         for backend in ("reference", "fast"):  # untimed: the kernels' compile or load, first-call imports
             run_sim(dataclasses.replace(base, core=backend, duration_s=min(base.duration_s, _WARM_UP_S)))
-        for _ in range(2):
+        for _ in range(_TIMED_RUNS):
             for backend in ("reference", "fast"):
                 used, summaries[backend] = _cpu_run(dataclasses.replace(base, core=backend), cpu)
                 cpu_s[backend].append(used)

@@ -36,7 +36,24 @@ def test_whole_runs_are_timed_after_an_untimed_warm_up_of_each_core(monkeypatch:
     (row,) = rows
     assert [d for _, d in fake.calls[:2]] == [ic._WARM_UP_S] * 2
     assert {core for core, _ in fake.calls[:2]} == {"reference", "fast"}
-    assert [d for _, d in fake.calls[2:]] == [30.0] * 4
+    assert [d for _, d in fake.calls[2:]] == [30.0] * 2 * ic._TIMED_RUNS
     # every timed run cost 1 s: the compile is not in the ratio
     assert row["cpu_ms_per_sim_s_fast"] == pytest.approx(1e3 / 30.0)
+    assert row["ratio"] == pytest.approx(1.0)
+
+
+def test_one_disturbed_run_does_not_move_the_reported_cost(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The median of the timed runs of each core: a run that took three times as long (the machine's load, not
+    the code) leaves the figure and the ratio where the other runs put them."""
+    fake = _FakeSim(first=1.0)
+    slow_call = 4  # the second timed run of the reference (calls: 2 warm-ups, then reference, fast, ...)
+
+    def cpu() -> float:  # 2 s more from that run's end on: that run alone took 3 s
+        return fake.cpu_s + (2.0 if len(fake.calls) > slow_call else 0.0)
+
+    monkeypatch.setattr(ic, "run_sim", fake)
+    monkeypatch.setattr(ic, "SIM_SCENARIOS", ("paper-cic-5x5-inverse",))
+    (row,) = ic._sim_runs(lambda: 0.0, Console(file=io.StringIO()), cpu=cpu)
+    assert fake.calls[slow_call][0] == "reference"
+    assert row["cpu_ms_per_sim_s_reference"] == pytest.approx(1e3 / 30.0)
     assert row["ratio"] == pytest.approx(1.0)

@@ -632,19 +632,16 @@ def _transposes(G: np.ndarray) -> np.ndarray:
 
 
 @_jit
-def _fusion_derivatives(
+def _fusion_first(
     S: np.ndarray, lam: np.ndarray, objective: int
-) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
-    """(f, g, H, gap, PD): :func:`cic_swarm.core.fusion._derivatives` — the natural f, gradient and Hessian of
-    the minimised f and the Frank–Wolfe gap at λ, with P = S(λ)⁻¹ = L⁻ᵀ L⁻¹:
-
-    trace_cov: g_j = −⟨S_j, P²⟩, H_jk = 2 Tr(P S_j P S_k P);  logdet: g_j = −⟨S_j, P⟩, H_jk = Tr(P S_j P S_k).
-    """
+) -> tuple[float, np.ndarray, float, np.ndarray, np.ndarray, bool]:
+    """(f, g, gap, P, W, PD): the first-order part of :func:`_fusion_derivatives` (its arithmetic), with
+    P = S(λ)⁻¹ = L⁻ᵀ L⁻¹ and W (P² for ``trace_cov``, P for ``logdet``) kept for the Hessian
+    (:func:`_hessian`), which a Newton iteration needs only where it takes a step."""
     k, d, _ = S.shape
-    H = np.zeros((k, k))
     _, L, ok = _fused_cholesky(S, lam)
     if not ok:
-        return 0.0, np.zeros(k), H, 0.0, False
+        return 0.0, np.zeros(k), 0.0, L, L, False
     X = _lower_inverse(L)
     Pm = np.dot(X.T, X)
     P = 0.5 * (Pm + Pm.T)
@@ -666,21 +663,24 @@ def _fusion_derivatives(
     for j in range(k):
         gl += g[j] * lam[j]
         gmin = min(gmin, g[j])
-    gap = max(0.0, gl - gmin)
-    # G_j = P S_j for every j as one product: [S_1 … S_k] stacked is (k d, d), and P S_j = (S_j P)ᵀ
-    G = np.dot(S.reshape(k * d, d), P).reshape(k, d, d)  # S_j P = (P S_j)ᵀ  (S_j, P symmetric)
-    if objective == TRACE_COV:
-        C = np.dot(S.reshape(k * d, d), W).reshape(k, d * d)  # C_j = S_j P²
-        # Tr(P S_j P S_m P) = ⟨S_j P², (S_m P)ᵀ⟩ = ⟨C_j, G_mᵀ⟩; G_mᵀ = P S_m
-        Gt = _transposes(G)
-        Hm = 2.0 * np.dot(C, Gt.reshape(k, d * d).T)
-    else:  # Tr(P S_j P S_m) = ⟨(S_j P)ᵀ, S_m P⟩ = ⟨G_jᵀ, G_m⟩
-        Gt = _transposes(G)
-        Hm = np.dot(Gt.reshape(k, d * d), G.reshape(k, d * d).T)
-    for j in range(k):
-        for m in range(k):
-            H[j, m] = 0.5 * (Hm[j, m] + Hm[m, j])
-    return value, g, H, gap, True
+    return value, g, max(0.0, gl - gmin), P, W, True
+
+
+@_jit
+def _fusion_derivatives(
+    S: np.ndarray, lam: np.ndarray, objective: int
+) -> tuple[float, np.ndarray, np.ndarray, float, bool]:
+    """(f, g, H, gap, PD): :func:`cic_swarm.core.fusion._derivatives` — the natural f, gradient and Hessian of
+    the minimised f and the Frank–Wolfe gap at λ, with P = S(λ)⁻¹ = L⁻ᵀ L⁻¹ (:func:`_fusion_first`, then
+    :func:`_hessian`):
+
+    trace_cov: g_j = −⟨S_j, P²⟩, H_jk = 2 Tr(P S_j P S_k P);  logdet: g_j = −⟨S_j, P⟩, H_jk = Tr(P S_j P S_k).
+    """
+    k = S.shape[0]
+    value, g, gap, P, W, ok = _fusion_first(S, lam, objective)
+    if not ok:
+        return 0.0, g, np.zeros((k, k)), 0.0, False
+    return value, g, _hessian(S, P, W, objective), gap, True
 
 
 _ARMIJO = 1e-4
@@ -708,7 +708,7 @@ def fusion_newton(
     """
     k = S.shape[0]
     lam = lam0.copy()
-    value, g, H, gap, ok = _fusion_derivatives(S, lam, objective)
+    value, g, gap, P, W, ok = _fusion_first(S, lam, objective)
     if not ok:
         return lam, 0, 0.0, 0.0, 1
     iterations = 0
@@ -716,6 +716,7 @@ def fusion_newton(
         if gap <= gap_tol * max(1.0, abs(value)) or iterations >= max_iter:
             break
         f = value if objective == TRACE_COV else -value
+        H = _hessian(S, P, W, objective)  # (where a step is taken: at the last point only the gap is read)
         trH = 0.0
         for j in range(k):
             trH += H[j, j]
@@ -748,13 +749,13 @@ def fusion_newton(
                 break
             t *= 0.5
         if accepted:
-            value_n, g_n, H_n, gap_n, ok_n = _fusion_derivatives(S, trial, objective)
+            value_n, g_n, gap_n, P_n, W_n, ok_n = _fusion_first(S, trial, objective)
         else:
             t = 1.0
             ok_n = False
             for _ in range(_GAP_HALVINGS):
                 trial = _simplex_point(lam, t, step)
-                value_n, g_n, H_n, gap_n, pd = _fusion_derivatives(S, trial, objective)
+                value_n, g_n, gap_n, P_n, W_n, pd = _fusion_first(S, trial, objective)
                 if pd and gap_n < gap:
                     accepted = True
                     ok_n = True
@@ -764,7 +765,7 @@ def fusion_newton(
                 break
         if not ok_n:
             break
-        lam, value, g, H, gap = trial, value_n, g_n, H_n, gap_n
+        lam, value, g, gap, P, W = trial, value_n, g_n, gap_n, P_n, W_n
         iterations += 1
     return lam, iterations, value, gap, 0
 
@@ -1471,7 +1472,7 @@ def _spread(
         lam[j] = w[label[j]] / count[label[j]]
     lam = np.maximum(lam, 0.0)
     lam = lam / np.sum(lam)
-    value, _g, _H, gap, ok = _fusion_derivatives(S, lam, objective)
+    value, _g, gap, _P, _W, ok = _fusion_first(S, lam, objective)
     return lam, value, gap, iterations, 0 if ok else 3
 
 

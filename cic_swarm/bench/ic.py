@@ -270,9 +270,13 @@ def _sim_runs(
         base = load_scenario(name)
         cpu_s: dict[str, list[float]] = {"reference": [], "fast": []}
         summaries: dict[str, dict[str, Any]] = {}
+        console.print(f"[bold]{name}[/bold]: an untimed {_WARM_UP_S:g} s run of each core …")
         for backend in ("reference", "fast"):  # untimed: the kernels' compile or load, first-call imports
             run_sim(dataclasses.replace(base, core=backend, duration_s=min(base.duration_s, _WARM_UP_S)))
-        for _ in range(_TIMED_RUNS):
+        for n in range(_TIMED_RUNS):
+            console.print(
+                f"[bold]{name}[/bold]: {base.duration_s:g} s with each core ({n + 1}/{_TIMED_RUNS}) …"
+            )
             for backend in ("reference", "fast"):
                 used, summaries[backend] = _cpu_run(dataclasses.replace(base, core=backend), cpu)
                 cpu_s[backend].append(used)

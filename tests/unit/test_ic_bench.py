@@ -32,8 +32,13 @@ def test_whole_runs_are_timed_after_an_untimed_warm_up_of_each_core(monkeypatch:
     fake = _FakeSim(first=50.0)  # a compile fifty times the run itself
     monkeypatch.setattr(ic, "run_sim", fake)
     monkeypatch.setattr(ic, "SIM_SCENARIOS", ("paper-cic-5x5-inverse",))
-    rows = ic._sim_runs(lambda: 0.0, Console(file=io.StringIO()), cpu=lambda: fake.cpu_s)
+    out = io.StringIO()
+    rows = ic._sim_runs(lambda: 0.0, Console(file=out, width=200), cpu=lambda: fake.cpu_s)
     (row,) = rows
+    shown = out.getvalue()  # progress before the table: the timed runs take minutes
+    assert "paper-cic-5x5-inverse: an untimed 1 s run of each core" in shown
+    assert f"30 s with each core ({ic._TIMED_RUNS}/{ic._TIMED_RUNS})" in shown
+    assert shown.index("with each core (1/") < shown.index("reference / fast")
     assert [d for _, d in fake.calls[:2]] == [ic._WARM_UP_S] * 2
     assert {core for core, _ in fake.calls[:2]} == {"reference", "fast"}
     assert [d for _, d in fake.calls[2:]] == [30.0] * 2 * ic._TIMED_RUNS

@@ -664,10 +664,9 @@ def _fusion_order(pairs: Sequence[InfoPair], objective: str, ids: Sequence[int] 
     k = len(pairs)
     if k < 2 or objective not in ("trace_cov", "logdet"):
         return None
-    d = pairs[0].c.shape[0]
-    for p in pairs:
-        if p.c.shape[0] != d:
-            return None
+    d = pairs[0].dim
+    if any(p.dim != d for p in pairs):
+        return None
     if ids is None:
         return list(range(k))
     if len(ids) != k or len(set(ids)) != k:
@@ -724,7 +723,7 @@ def _round_result(out: tuple[Any, ...], order: list[int]) -> tuple[Array, Array,
         s=s_star,
         objective=float(value),
         gap=float(gap),
-        support=sum(1 for v in fused if v > fusion.SUPPORT_TOL),
+        support=fusion.support(lam),
         iterations=int(iterations),
         solver="fast",
     )

@@ -54,7 +54,14 @@ SOLVERS: tuple[str, ...] = ("fast", "cvxpy")
 """Accepted solver names; ``fast`` is the default, ``cvxpy`` the SDP reference."""
 
 SUPPORT_TOL = 1e-9
-"""A weight λ_j counts in the support when λ_j > SUPPORT_TOL."""
+"""A weight λ_j counts in the support when λ_j > SUPPORT_TOL (:func:`support`)."""
+
+
+def support(lam: ArrayLike) -> int:
+    """The number of weights in the support: λ_j > :data:`SUPPORT_TOL` (a handful of them: Python floats)."""
+    values = lam.tolist() if isinstance(lam, np.ndarray) else np.asarray(lam, dtype=float).tolist()
+    return sum(1 for v in values if v > SUPPORT_TOL)
+
 
 TIE_RTOL = 1e-12
 """Relative tolerance under which two traces tie (``trace_info``) or two priors are identical."""
@@ -458,7 +465,7 @@ def _result(
         s=None,
         objective=value,
         gap=gap,
-        support=int(np.count_nonzero(lam > SUPPORT_TOL)),
+        support=support(lam),
         iterations=int(iterations),
         solver=solver,
     )

@@ -28,7 +28,7 @@ import numpy as np
 
 from cic_swarm.core.estimator import stack
 from cic_swarm.core.faults import FAMILIES, WORLD, LinkFaults
-from cic_swarm.core.fusion import SUPPORT_TOL
+from cic_swarm.core.fusion import support
 from cic_swarm.core.models import Array
 from cic_swarm.errors import RunError
 from cic_swarm.metrics import (
@@ -735,8 +735,9 @@ class World:
 
 
 def _fusion_record(st: HerderStatus) -> FusionRecord:
-    support = sum(1 for v in np.asarray(st.lam).tolist() if v > SUPPORT_TOL)
-    return FusionRecord(gap=st.gap, support=support, solve_ms=st.solve_ms, neighbours=len(st.neighbours))
+    return FusionRecord(
+        gap=st.gap, support=support(st.lam), solve_ms=st.solve_ms, neighbours=len(st.neighbours)
+    )
 
 
 def _percentiles(name: str, v: list[float]) -> dict[str, float | None]:

@@ -662,3 +662,12 @@ def test_load_recorded_problems(tmp_path: Path) -> None:
         load_recorded_problems(path)
     with pytest.raises(FileNotFoundError):
         load_recorded_problems(tmp_path / "missing.npz")
+
+
+def test_the_support_counts_the_weights_above_its_tolerance() -> None:
+    """fusion.support: the one definition the solvers, the compiled round and the world's records use."""
+    from cic_swarm.core.fusion import SUPPORT_TOL, support
+
+    assert support([0.5, SUPPORT_TOL, 0.5]) == 2  # (at the tolerance: out)
+    assert support(np.array([0.7, 0.3, 0.0])) == 2
+    assert support(np.array([1.0])) == 1

@@ -653,6 +653,167 @@ def _trusted_maker(cls: type[Any]) -> Callable[..., Any]:
     return trusted
 
 
+class _ReaderSource:
+    """The source of one message class's compiled fast reader (see :func:`_reader`), leaf by leaf.
+
+    ``body`` checks the structure, sizes and scalars; ``late`` runs after one finiteness check of all the
+    message's float data (the gathers and factorisations of the symmetric matrices); every failed check is
+    ``return None``. ``env`` holds the names the source uses.
+    """
+
+    def __init__(self) -> None:
+        self.env: dict[str, Any] = {
+            "__fb": np.frombuffer, "__f8": np.dtype("<f8"), "__i8": np.dtype("<i8"), "__unique": np.unique,
+            "__isfinite": math.isfinite, "__finite": _finite, "__join": b"".join, "__DENSE": _DENSE,
+            "__SYM": _SYM, "__upper": _upper, "__potrf": _potrf,
+        }  # fmt: skip
+        self.body: list[str] = []
+        self.late: list[str] = []
+        self.floats: list[str] = []  # the names of the float data buffers
+        self.bound: dict[str, str] = {}  # shape symbol -> the name of its size
+
+    def fail(self, cond: str, pad: str = "    ") -> None:
+        self.body += [f"{pad}if {cond}:", f"{pad}    return None"]
+
+    def size_of(self, symbol: str) -> str:
+        """The name of the function of the limits that gives the scenario size ``symbol``."""
+        name = "__of_" + symbol.replace("+", "_")
+        self.env[name] = _SCENARIO[symbol].of
+        return name
+
+    def bind(self, sym: str, size: str) -> None:
+        """The rules of :func:`_bind`: a symbol's first size binds it; a scenario size is the limits'."""
+        if sym in self.bound:
+            self.fail(f"{size} != {self.bound[sym]}")
+            return
+        name = self.bound[sym] = f"s{len(self.bound)}"
+        self.body.append(f"    {name} = {size}")
+        self.fail(f"{name} > {MAX_DIM}")
+        scenario = _SCENARIO.get(sym)
+        if scenario is not None:
+            if scenario.even_from:
+                self.fail(f"{name} < {scenario.even_from} or {name} % 2")
+            self.fail(f"limits is not None and {name} != {self.size_of(sym)}(limits)")
+
+    def below(self, value: str, symbol: str | None, pad: str = "    ") -> None:
+        if symbol is not None:
+            self.fail(f"limits is not None and {value} >= {self.size_of(symbol)}(limits)", pad)
+
+    def leaf(self, j: int, leaf: Any) -> bool:
+        """Add the checks of leaf ``j`` (its raw value ``r{j}``, its value ``v{j}``); False if not compiled."""
+        r, v, kind = f"r{j}", f"v{j}", type(leaf)
+        if kind is _Int:
+            self.body.append(f"    {v} = {r}")
+            self.fail(f"type({v}) is not int or not 0 <= {v} < {leaf.hi}")
+            self.below(v, leaf.below)
+        elif kind is _Real:
+            test = f"type({v}) is not float or not __isfinite({v})"
+            test += f" or {v} <= {leaf.gt!r}" if leaf.gt is not None else ""
+            test += f" or {v} < {leaf.ge!r}" if leaf.ge is not None else ""
+            self.body.append(f"    {v} = {r}")
+            self.fail(f"{v} is not None and ({test})" if leaf.nullable else test)
+        elif kind is _Text and not leaf.choices and leaf.pattern is None:
+            self.body.append(f"    {v} = {r}")
+            self.fail(f"type({v}) is not str or len({v}) > {leaf.max_len}")
+        elif kind is _Ids:
+            self.ids(r, v, leaf)
+        elif kind is _Sym:
+            self.sym(j, r, v, leaf)
+        elif kind is _Array:
+            self.array(j, r, v, leaf)
+        else:  # a detail map, a text with choices or a pattern
+            return False
+        return True
+
+    def ids(self, r: str, v: str, leaf: Any) -> None:
+        self.fail(f"type({r}) is not list or not {leaf.min_len} <= len({r}) <= {MAX_DIM}")
+        self.fail(f"not all(type(x) is int for x in {r})")
+        self.body.append(f"    {v} = tuple({r})")
+        self.fail(f"{v} and (min({v}) < 0 or max({v}) >= {MAX_ENTITIES}) or len(set({v})) != len({v})")
+        if leaf.length is not None:
+            self.bind(leaf.length, f"len({v})")
+        if leaf.below is not None:  # (an empty list has no id to bound)
+            self.fail(f"{v} and limits is not None and max({v}) >= {self.size_of(leaf.below)}(limits)")
+
+    def sym(self, j: int, r: str, v: str, leaf: Any) -> None:
+        n = f"n{j}"
+        self.fail(f"type({r}) is not dict or {r}.keys() != __SYM or {r}['dtype'] != '<f8'")
+        self.body.append(f"    d{j}, {n} = {r}['data'], {r}['sym']")
+        self.fail(f"type(d{j}) is not bytes or type({n}) is not int or not 0 <= {n} <= {_GATHER_MAX}")
+        self.fail(f"len(d{j}) != 4 * {n} * ({n} + 1)")
+        self.bind(leaf.dim, n)
+        self.floats.append(f"d{j}")
+        self.late += [f"    {v} = __fb(d{j}, __f8)[__upper({n})[1]]", f"    {v}.setflags(write=False)"]
+        test = (
+            f"__potrf({v}, lower=True, clean=False)[1] != 0"
+            if leaf.definite
+            else f"{v}.diagonal().min() < 0.0"
+        )
+        self.late += [f"    if {n} and {test}:", "        return None"]
+
+    def array(self, j: int, r: str, v: str, leaf: Any) -> None:
+        nd = len(leaf.shape)
+        dims = [f"m{j}_{i}" for i in range(nd)]
+        self.fail(f"type({r}) is not dict or {r}.keys() != __DENSE or {r}['dtype'] != {leaf.dtype!r}")
+        self.body.append(f"    d{j}, h{j} = {r}['data'], {r}['shape']")
+        self.fail(f"type(d{j}) is not bytes or type(h{j}) is not list or len(h{j}) != {nd}")
+        self.body.append(f"    {', '.join(dims)}{',' * (nd == 1)} = h{j}")
+        for dim, size in zip(dims, leaf.shape, strict=True):
+            self.fail(f"type({dim}) is not int or not 0 <= {dim} <= {MAX_DIM}")
+            if isinstance(size, int):
+                self.fail(f"{dim} != {size}")
+            else:
+                self.bind(size, dim)
+        self.fail(f"len(d{j}) != 8 * {' * '.join(dims)}")
+        typed = f"__fb(d{j}, {'__f8' if leaf.dtype == '<f8' else '__i8'})"
+        self.body.append(f"    {v} = {typed}" + ("" if nd == 1 else f".reshape({', '.join(dims)})"))
+        if leaf.dtype == "<f8":
+            self.floats.append(f"d{j}")
+            return
+        cap = _SCENARIO[leaf.below or "M+N"].cap
+        self.body += [f"    if {v}.size:", f"        lo{j}, hi{j} = int({v}.min()), int({v}.max())"]
+        self.fail(f"lo{j} < 0 or hi{j} >= {cap} or __unique({v}).size != {v}.size", pad="        ")
+        self.below(f"hi{j}", leaf.below, pad="        ")
+
+    def finite(self) -> list[str]:
+        if not self.floats:
+            return []
+        data = self.floats[0] if len(self.floats) == 1 else f"__join(({', '.join(self.floats)},))"
+        return [f"    if not __finite(__fb({data}, __f8)):", "        return None"]
+
+
+def _reader(cls: type[Any]) -> Callable[[dict[str, Any], Limits | None], Any] | None:
+    """The fast path of :meth:`_Message._from_wire` for a message class: its wire map's checks, compiled from
+    the declaration as :func:`_encoder` is — the message if every rule holds, else None (and the generic
+    reader, which names what is wrong, runs instead). It never accepts what the generic reader rejects
+    (``tests/unit/test_messages.py`` compares them on valid and broken maps); it may leave a valid map to it
+    (an int sent for a float, a matrix of order > 512). None for a class it cannot compile (a detail map, a
+    class with checks of its own)."""
+    if "_from_wire" in vars(cls):  # its own checks (SubInfo's ids and e = 2n): the generic path only
+        return None
+    src, leaves = _ReaderSource(), cls.LEAVES
+    if not all(src.leaf(j, leaf) for j, leaf in enumerate(leaves)):
+        return None
+    head = [f"    if len(wire) != {3 + len(leaves)}:", "        return None", "    try:"]
+    head += [f"        r{j} = wire[{leaf.key!r}]" for j, leaf in enumerate(leaves)]
+    head += ["    except KeyError:", "        return None"]
+    groups = [spec for spec in cls.FIELDS if isinstance(spec, _Group)]
+    parts = {id(part) for spec in groups for part in spec.parts}
+    index = {id(leaf): j for j, leaf in enumerate(leaves)}
+    store = ["    msg = __new(__cls)", "    values = msg.__dict__", "    values['run'] = wire['run']"]
+    store += [f"    values[{leaf.key!r}] = v{j}" for j, leaf in enumerate(leaves) if id(leaf) not in parts]
+    for g, spec in enumerate(groups):  # as the generic reader: the parts joined by the group's constructor
+        src.env[f"__make{g}"] = spec.make
+        store.append(
+            f"    values[{spec.key!r}] = __make{g}({', '.join(f'v{index[id(p)]}' for p in spec.parts)})"
+        )
+    src.env.update({"__new": object.__new__, "__cls": cls})
+    lines = ["def fast(wire, limits):", *head, *src.body, *src.finite(), *src.late, *store, "    return msg"]
+    exec("\n".join(lines), src.env)
+    fast: Callable[[dict[str, Any], Limits | None], Any] = src.env["fast"]
+    return fast
+
+
 _FIELDS_HEADING: Final = "\n\n    Fields\n    ------\n"
 """Where the generated field list starts in a message's docstring."""
 
@@ -675,6 +836,8 @@ class _Declared:
     _DEFAULTS: ClassVar[dict[str, Callable[[], Any] | None]] = {}
     """Every field → a maker of its default (None: required), for :meth:`_Message.trusted`."""
     _SHARED: ClassVar[dict[str, Any]] = {}
+    _FAST: ClassVar[Callable[[dict[str, Any], Limits | None], Any] | None] = None
+    """The compiled fast path of decoding (:func:`_reader`), or None."""
     """The defaults that are one shared value (every default of a declared field: an immutable value, or an
     array never mutated), filled in by :meth:`_Message.trusted` before the given values."""
 
@@ -709,6 +872,8 @@ class _Declared:
         }
         setattr(cls, "encode", _encoder(cls.TYPE, cls.LEAVES))  # noqa: B010 (mypy: not a method assignment)
         setattr(cls, "trusted", staticmethod(_trusted_maker(cls)))  # noqa: B010 (the same)
+        fast = _reader(cls)
+        cls._FAST = None if fast is None else staticmethod(fast)
         fields = "".join(f"    {spec.key}\n        {spec.doc}\n" for spec in cls.FIELDS)
         cls.__doc__ = f"{cls.__doc__ or ''}{_FIELDS_HEADING}{fields}"
 
@@ -1116,8 +1281,9 @@ def decode(
     """
     validate_run(run)
     wire = _unpack(payload)
-    msg: _Message = _envelope(wire, run, expect)._from_wire(wire, limits)
-    return msg
+    cls = _envelope(wire, run, expect)
+    msg: _Message | None = cls._FAST(wire, limits) if cls._FAST is not None else None
+    return cls._from_wire(wire, limits) if msg is None else msg
 
 
 def to_jsonable(msg: Message) -> dict[str, Any]:

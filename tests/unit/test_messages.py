@@ -919,3 +919,171 @@ def test_subinfo_entity_ids_are_checked_against_the_scenario() -> None:
     with pytest.raises(DecodeError, match=r"subinfo\.ids") as err:
         decode(msg.encode(), run=RUN, expect=SubInfo, limits=Limits(evaders=M - 1, herders=N))
     assert err.value.reason == "limits"
+
+
+# -------------------------------------------------------------------------------------------------
+# the compiled fast path of decoding agrees with the generic reader
+# -------------------------------------------------------------------------------------------------
+HOT = ("tick", "meas", "info", "cmd", "herder_status")
+"""The messages of every round: each has a compiled fast path (their decoding is a round's largest cost)."""
+
+
+def _fast_agrees(wire: dict[str, Any], limits: Limits | None) -> bool:
+    """Whether the fast path took ``wire``; it must never take a map the generic reader rejects, and what
+    it takes must be exactly what the generic reader makes (values, their types, frozen arrays)."""
+    cls = MESSAGE_TYPES[wire["type"]]
+    assert cls._FAST is not None
+    try:
+        generic = cls._from_wire(wire, limits)
+    except DecodeError:
+        generic = None
+    fast = cls._FAST(wire, limits)
+    if fast is None:
+        return False
+    assert generic is not None, f"the fast path took a map the generic reader rejects: {wire!r:.300}"
+    assert fast == generic
+    for a, b in zip(cls._GET(fast), cls._GET(generic), strict=True):
+        assert type(a) is type(b)
+        if isinstance(a, np.ndarray):
+            assert a.dtype == b.dtype and a.shape == b.shape and not a.flags.writeable
+    return True
+
+
+def test_the_round_messages_have_a_fast_path_and_subinfo_keeps_its_own_checks() -> None:
+    assert all(MESSAGE_TYPES[kind]._FAST is not None for kind in HOT)
+    assert SubInfo._FAST is None  # its ids-ascending and e = 2n checks live in its own _from_wire
+
+
+FAST_EXAMPLES = [j for j, m in enumerate(all_messages(np.random.default_rng(0))) if type(m)._FAST is not None]
+
+
+@pytest.mark.parametrize("index", FAST_EXAMPLES)
+def test_the_fast_path_takes_every_valid_message(index: int) -> None:
+    msg = all_messages(np.random.default_rng(0))[index]
+    wire = msgpack.unpackb(msg.encode())
+    for limits in (LIMITS, None):
+        assert _fast_agrees(wire, limits)
+        assert decode(msg.encode(), run=RUN, limits=limits) == msg
+    if msg.TYPE in ("tick", "info", "herder_status"):  # sized by the scenario: other limits, both reject
+        assert not _fast_agrees(wire, Limits(M + 1, N))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(m=st.integers(1, 6), n=st.integers(1, 4), seed=st.integers(0, 2**32 - 1))
+def test_the_fast_path_takes_sized_messages_of_every_scenario(m: int, n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    for msg in (make_tick(rng, m, n), make_info(rng, m, n)):
+        wire = msgpack.unpackb(msg.encode())
+        assert _fast_agrees(wire, Limits(m, n)) and _fast_agrees(wire, None)
+
+
+BROKEN_LEAVES: list[object] = [
+    *GARBAGE_VALUES, 2**53, 0.0, -0.0, 1e308, math.inf, 7, [0, 0], [0, 10_000], [True], list(range(40)),
+    {"dtype": "<f8", "shape": [2], "data": bytes(16)}, {"dtype": "<f8", "shape": [3], "data": bytes(24)},
+    {"dtype": "<f8", "shape": [M, 2], "data": bytes(16 * M)}, {"dtype": "<f8", "shape": [D], "data": bytes(8 * D)},
+    {"dtype": "<f8", "shape": [D + 2], "data": bytes(8 * D + 16)}, {"dtype": "<i8", "shape": [2], "data": bytes(16)},
+    {"dtype": "<f8", "sym": D, "data": bytes(4 * D * (D + 1))}, {"dtype": "<f8", "sym": 2, "data": bytes(24)},
+    {"dtype": "<f8", "sym": D, "data": np.eye(D)[np.triu_indices(D)].tobytes()},
+    {"dtype": "<f8", "sym": D, "data": (-np.eye(D))[np.triu_indices(D)].tobytes()},
+    {"dtype": "<f8", "shape": [2], "data": np.array([1.0, math.nan]).tobytes()},
+    {"dtype": "<f8", "shape": [2], "data": bytes(16), "x": 1}, {"dtype": ">f8", "shape": [2], "data": bytes(16)},
+    {"dtype": "<f8", "shape": [2.0], "data": bytes(16)}, {"dtype": "<f8", "shape": [-2], "data": b""},
+]  # fmt: skip
+"""Leaf values that are wrong somewhere — a type, a range, a size or symbol, finiteness, definiteness — and
+some that are right somewhere (the identity as S, [0, 0] as a position)."""
+
+
+LIMIT_CHOICES: list[Limits | None] = [LIMITS, None, Limits(M, N + 1)]
+
+
+@pytest.mark.parametrize("kind", (*HOT, "roster", "stop"))
+def test_the_fast_path_never_takes_a_broken_leaf(kind: str) -> None:
+    """Every leaf of the message replaced by every one of :data:`BROKEN_LEAVES`, under each limits."""
+    names = sorted(set(_valid_wire(kind)) - {"v", "type", "run"})
+    for name in names:
+        for value in BROKEN_LEAVES:
+            for limits in LIMIT_CHOICES:
+                wire = _valid_wire(kind)
+                wire[name] = value
+                _fast_agrees(wire, limits)
+
+
+def _dense(a: object, dtype: str = "<f8") -> dict[str, Any]:
+    return {"dtype": dtype, "shape": list(np.shape(a)), "data": np.asarray(a, dtype).tobytes()}
+
+
+def _triangle(a: np.ndarray[Any, Any]) -> dict[str, Any]:
+    return {"dtype": "<f8", "sym": a.shape[0], "data": a[np.triu_indices(a.shape[0])].tobytes()}
+
+
+def _broken_maps() -> list[dict[str, Any]]:
+    """Maps each broken in one way the single-leaf replacements cannot reach (the other leaves agree)."""
+    indefinite, negative = np.eye(D), np.zeros((D, D))
+    indefinite[0, 0], negative[1, 1] = -1.0, -1e-3
+    cases: list[tuple[str, dict[str, Any]]] = [
+        ("info", {"S": _triangle(indefinite)}),
+        ("info", {"S": _triangle(np.zeros((D, D)))}),
+        ("info", {"C": _triangle(negative)}),
+        ("info", {"c": _dense(np.zeros(D + 2)), "C": _triangle(np.zeros((D + 2, D + 2)))}),  # D ≠ D
+        ("info", {"herder": N}),
+        ("meas", {"indices": _dense([1, 1], "<i8"), "z": _dense(np.zeros((2, 2)))}),
+        ("meas", {"indices": _dense([0, M + N], "<i8"), "z": _dense(np.zeros((2, 2)))}),
+        ("meas", {"indices": _dense([-1, 0], "<i8"), "z": _dense(np.zeros((2, 2)))}),
+        ("meas", {"indices": _dense([0, 1], "<i8"), "z": _dense(np.zeros((3, 2)))}),
+        ("herder_status", {"neighbours": [0, 0], "lam": _dense([0.5, 0.5])}),
+        ("herder_status", {"neighbours": [0, N], "lam": _dense([0.5, 0.5])}),
+        ("herder_status", {"neighbours": [0, 1], "lam": _dense([1.0])}),
+        ("herder_status", {"nees": -1.0}),
+        ("tick", {"x": _dense(np.zeros((M + 1, 2))), "x_ref": _dense(np.zeros((M + 1, 2)))}),
+        ("tick", {"t": -1.0}),
+        ("cmd", {"herder": N}),
+        ("roster", {"live": [1, 1]}),
+    ]
+    out = []
+    for kind, leaves in cases:
+        wire = _valid_wire(kind)
+        wire.update(leaves)
+        out.append(wire)
+    return out
+
+
+@pytest.mark.parametrize("index", range(len(_broken_maps())))
+def test_the_fast_path_never_takes_a_broken_map(index: int) -> None:
+    wire = _broken_maps()[index]
+    with pytest.raises(DecodeError):  # broken indeed
+        MESSAGE_TYPES[wire["type"]]._from_wire(wire, LIMITS)
+    for limits in LIMIT_CHOICES:
+        _fast_agrees(wire, limits)
+    assert MESSAGE_TYPES[wire["type"]]._FAST(wire, LIMITS) is None
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    kind=st.sampled_from((*HOT, "roster", "stop")),
+    replace=st.lists(st.tuples(st.integers(0, 20), st.sampled_from(BROKEN_LEAVES)), max_size=2),
+    nan_at=st.none() | st.integers(0, 200),
+    limits=st.sampled_from(LIMIT_CHOICES),
+)
+def test_the_fast_path_agrees_on_combined_breakage(
+    kind: str, replace: list[tuple[int, object]], nan_at: int | None, limits: Limits | None
+) -> None:
+    wire = _valid_wire(kind)
+    names = sorted(set(wire) - {"v", "type", "run"})
+    for which, value in replace:
+        wire[names[which % len(names)]] = value
+    arrays = [k for k in names if isinstance(wire[k], dict) and wire[k].get("dtype") == "<f8"]
+    if nan_at is not None and arrays:  # a non-finite value somewhere in one of the float arrays
+        leaf = wire[arrays[nan_at % len(arrays)]]
+        if isinstance(leaf.get("data"), bytes) and len(leaf["data"]) >= 8 and len(leaf["data"]) % 8 == 0:
+            a = np.frombuffer(leaf["data"], "<f8").copy()
+            a[nan_at % a.size] = (math.nan, math.inf, -math.inf)[nan_at % 3]
+            leaf["data"] = a.tobytes()
+    _fast_agrees(wire, limits)
+
+
+def test_the_fast_path_leaves_unusual_valid_maps_to_the_generic_reader() -> None:
+    wire = msgpack.unpackb(make_status(np.random.default_rng(3), nees=None).encode())
+    assert _fast_agrees(wire, LIMITS)  # nil where the rule allows it
+    wire["gap"] = 2  # an int for a float: valid, converted by the generic reader only
+    assert not _fast_agrees(wire, LIMITS)
+    assert decode(msgpack.packb(wire), run=RUN, limits=LIMITS).gap == 2.0

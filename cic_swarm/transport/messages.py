@@ -789,8 +789,9 @@ def _reader(cls: type[Any]) -> Callable[[dict[str, Any], Limits | None], Any] | 
     (``tests/unit/test_messages.py`` compares them on valid and broken maps); it may leave a valid map to it
     (an int sent for a float, a matrix of order > 512). None for a class it cannot compile (a detail map, a
     class with checks of its own)."""
-    if "_from_wire" in vars(cls):  # its own checks (SubInfo's ids and e = 2n): the generic path only
-        return None
+    generic = cast(Any, _Message._from_wire).__func__
+    if getattr(getattr(cls, "_from_wire", None), "__func__", None) is not generic:
+        return None  # checks of its own (SubInfo's ids and e = 2n), or of a base: the generic path only
     src, leaves = _ReaderSource(), cls.LEAVES
     if not all(src.leaf(j, leaf) for j, leaf in enumerate(leaves)):
         return None
@@ -836,10 +837,10 @@ class _Declared:
     _DEFAULTS: ClassVar[dict[str, Callable[[], Any] | None]] = {}
     """Every field → a maker of its default (None: required), for :meth:`_Message.trusted`."""
     _SHARED: ClassVar[dict[str, Any]] = {}
-    _FAST: ClassVar[Callable[[dict[str, Any], Limits | None], Any] | None] = None
-    """The compiled fast path of decoding (:func:`_reader`), or None."""
     """The defaults that are one shared value (every default of a declared field: an immutable value, or an
     array never mutated), filled in by :meth:`_Message.trusted` before the given values."""
+    _FAST: ClassVar[Callable[[dict[str, Any], Limits | None], Any] | None] = None
+    """The compiled fast path of decoding (:func:`_reader`), or None."""
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -856,8 +857,9 @@ class _Declared:
                 part.path = f"{key}.{part.key}"
         dataclasses.dataclass(frozen=True, eq=False)(cls)
         if not specs:
-            if cls._DEFAULTS:  # a subclass of a message: its own constructor, of its own class
+            if cls._DEFAULTS:  # a subclass of a message: its own constructor and reader, of its own class
                 setattr(cls, "trusted", staticmethod(_trusted_maker(cls)))  # noqa: B010
+                cls._set_reader()
             return
         if undeclared := {f.name for f in dataclasses.fields(cast(Any, cls))} - {"run", *specs}:
             raise TypeError(f"{cls.__name__}: fields {sorted(undeclared)} have no field spec")
@@ -872,10 +874,15 @@ class _Declared:
         }
         setattr(cls, "encode", _encoder(cls.TYPE, cls.LEAVES))  # noqa: B010 (mypy: not a method assignment)
         setattr(cls, "trusted", staticmethod(_trusted_maker(cls)))  # noqa: B010 (the same)
-        fast = _reader(cls)
-        cls._FAST = None if fast is None else staticmethod(fast)
+        cls._set_reader()
         fields = "".join(f"    {spec.key}\n        {spec.doc}\n" for spec in cls.FIELDS)
         cls.__doc__ = f"{cls.__doc__ or ''}{_FIELDS_HEADING}{fields}"
+
+    @classmethod
+    def _set_reader(cls) -> None:
+        """Compile the class's fast reader (:func:`_reader`) into :attr:`_FAST`."""
+        fast = _reader(cls)
+        cls._FAST = None if fast is None else staticmethod(fast)
 
 
 class _Message(_Declared):

@@ -953,6 +953,16 @@ def test_the_round_messages_have_a_fast_path_and_subinfo_keeps_its_own_checks() 
     assert all(MESSAGE_TYPES[kind]._FAST is not None for kind in HOT)
     assert SubInfo._FAST is None  # its ids-ascending and e = 2n checks live in its own _from_wire
 
+    class LateTick(Tick):
+        pass
+
+    class OtherSubInfo(SubInfo):
+        pass
+
+    wire = msgpack.unpackb(make_tick(np.random.default_rng(1)).encode())
+    assert type(LateTick._FAST(wire, LIMITS)) is LateTick  # a subclass reads into its own class
+    assert OtherSubInfo._FAST is None  # and keeps its base's own checks
+
 
 FAST_EXAMPLES = [j for j, m in enumerate(all_messages(np.random.default_rng(0))) if type(m)._FAST is not None]
 

@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final
+from typing import Any, Final, cast
 
 from cic_swarm import corecache
 from cic_swarm.corecache import Spawn
@@ -132,6 +132,17 @@ class Child:
     log: Path
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """The CPU time (user + system) process ``pid`` has used so far, s, from ``/proc/<pid>/stat``; None where
+    there is no such file (not Linux, or the process is gone)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text(encoding="ascii")
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[1].split()  # (the command name, in parentheses, may hold spaces)
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class Supervisor:
     """Starts, follows and stops the children of one run. Every wait and deadline is on ``clock``
     (default :class:`~cic_swarm.runtime.clock.WallClock`); waits inside the bus are the bus's own."""
@@ -153,6 +164,10 @@ class Supervisor:
         self.started = False
         self.events: list[dict[str, Any]] = []
         self.frozen: set[int] = set()  # PIDs stopped by a freeze (continued before any stop)
+        self.cpu_at_done: dict[int, float] | None = None
+        self.run_cpu_s: float | None = None
+        """The CPU of all the children from the start to the world's "done", s (None if not measured, or
+        if a child ended or started in between: a fault's kill or restart)."""
         faults = [(f.at_s, f.kind, f.herder) for f in cfg.scenario.faults if f.kind != "partition"]
         faults += [(f.end_s, "thaw", f.herder) for f in cfg.scenario.faults if f.kind == "freeze"]
         if cfg.kill_herder_at_s is not None:
@@ -338,18 +353,36 @@ class Supervisor:
                     t0=self.clock.wall() + lead,
                     herders=list(range(c.scenario.N)),
                 )
+                cpu0 = self.children_cpu_s()
                 bus.publish(self.keys.ctl_start, start.encode(), block=True)
                 self.started = True
                 summary = self._follow(bus, status_sub, stop_sub, progress)
+                self._run_cpu(summary, cpu0)
                 self.wait_recording()
                 if self.traffic_sub is not None:
                     self._count_traffic()
                     summary["traffic"] = dict(self.traffic)
                 if self.events:  # the process faults done, beside the world's events (and in summary.json)
                     summary["events"] = sorted(summary["events"] + self.events, key=lambda e: e["t"])
+                if self.events or self.run_cpu_s is not None:
                     path = c.out_dir / "summary.json"
                     path.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
                 return summary
+
+    def _run_cpu(self, summary: dict[str, Any], cpu0: dict[int, float] | None) -> None:
+        """``runtime.processes_cpu_s``: the CPU of all the children from the start to the world's "done" — if
+        the same processes ran throughout (a fault's kill or restart leaves it out)."""
+        done = self.cpu_at_done
+        if cpu0 is not None and done is not None and cpu0.keys() == done.keys():
+            self.run_cpu_s = sum(done.values()) - sum(cpu0.values())
+            if isinstance(summary.get("runtime"), dict):
+                summary["runtime"]["processes_cpu_s"] = self.run_cpu_s
+
+    def children_cpu_s(self) -> dict[int, float] | None:
+        """The CPU time each running child has used so far, s, by PID (None if one cannot be read). Taken at
+        the start and at the world's "done": the run's own CPU, without start-up and shutdown."""
+        times = {ch.proc.pid: process_cpu_s(ch.proc.pid) for ch in self.children if ch.proc.poll() is None}
+        return None if any(t is None for t in times.values()) else cast(dict[int, float], times)
 
     def _count_traffic(self) -> None:
         if self.traffic_sub is not None:
@@ -377,6 +410,7 @@ class Supervisor:
                     progress(st.t, c.scenario.duration_s, st.state)
                 self.do_faults(st.t)
                 if st.state == "done":
+                    self.cpu_at_done = self.children_cpu_s()
                     break
                 if st.state == "failed":
                     raise RunError(f"the world reports a failure: {dict(st.detail)}")

@@ -1,13 +1,15 @@
 """``cic-swarm bench runtime``: the in-process ``sim`` against the distributed runtime, in one run.
 
 For 3, 5 and 10 herders (CIC, one OS process each, over Zenoh on loopback): ``sim`` wall time, lockstep ``up``
-wall time, their ratio, messages and bytes per second on the wire; then ``realtime`` mode: command latency
+wall time, their ratio, the CPU of all of ``up``'s processes from the start to the end of the run per simulated
+second (which the machine's other load moves much less than the wall time), messages and bytes per second on the wire; then ``realtime`` mode: command latency
 and tick lateness (p50/p99), commands that missed their tick, rounds with a missing pair, gossip age.
 """
 
 from __future__ import annotations
 
 import math
+import statistics
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -163,6 +165,8 @@ def _cell(
         "tick_late_p99_all": [x["runtime"]["tick_lateness_ms_p99"] for x in runs],
         "missed_commands_all": [x["runtime"]["missed_commands"] for x in runs],
         "missed_rounds_all": [x["runtime"]["missed_rounds"] for x in runs],
+        "cpu_ms_per_sim_s": _cpu_ms(runs, duration_s),
+        "cpu_ms_per_sim_s_all": [c / duration_s * 1e3 for c in _cpu_s(runs)],
     }
     if mode == "lockstep":
         console.print(
@@ -181,6 +185,17 @@ def _cell(
         row[mode]["msg_per_s"] = traffic["messages"] / traffic_wall
         row[mode]["kib_per_s"] = traffic["bytes"] / traffic_wall / 1024
         row[mode]["msg_per_sim_s"] = traffic["messages"] / duration_s
+
+
+def _cpu_ms(runs: list[dict[str, Any]], duration_s: float) -> float | None:
+    """The median CPU of all of a run's processes from its start to its end (its summary's
+    ``runtime.processes_cpu_s``: without start-up and shutdown), ms per simulated second; None where not measured."""
+    cpu = _cpu_s(runs)
+    return statistics.median(cpu) / duration_s * 1e3 if cpu else None
+
+
+def _cpu_s(runs: list[dict[str, Any]]) -> list[float]:
+    return [x["runtime"]["processes_cpu_s"] for x in runs if "processes_cpu_s" in x.get("runtime", {})]
 
 
 def up_once(
@@ -243,6 +258,7 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
         "lockstep wall [s]",
         "lockstep / sim",
         "lockstep × real time",
+        "lockstep CPU per simulated s [ms]",
         "msg/s",
         "KiB/s",
         "msgs per simulated s",
@@ -267,6 +283,12 @@ def render_runtime_tables(rows: list[dict[str, Any]], duration_s: float) -> Tabl
             + (
                 f" ({min(lk['rtf_all']):.1f}–{max(lk['rtf_all']):.1f})"
                 if len(lk.get("rtf_all", [])) > 1
+                else ""
+            ),
+            _f(lk.get("cpu_ms_per_sim_s"), ".0f")
+            + (
+                f" ({min(lk['cpu_ms_per_sim_s_all']):.0f}–{max(lk['cpu_ms_per_sim_s_all']):.0f})"
+                if len(lk.get("cpu_ms_per_sim_s_all", [])) > 1
                 else ""
             ),
             _f(lk["msg_per_s"], ".0f"),

@@ -52,6 +52,7 @@ def test_killed_herder_leaves_and_the_run_completes(tmp_path: Path) -> None:
     cfg = UpConfig(scenario_ref=str(path), scenario=sc, out_dir=tmp_path / "kill", kill_herder_at_s=(2, 2.0))
     summary = run_up(cfg, lambda c: ZenohBus(BusConfig(mode="client", connect=tuple(c))), loopback_endpoint())
     assert summary["sim_time_s"] == pytest.approx(8.0)
+    assert "processes_cpu_s" not in summary["runtime"]  # a process ended between start and end: not measured
     lost = [e for e in summary["events"] if e["event"] == "herder_lost"]
     assert [e["herder"] for e in lost] == [2]
     t_lost = lost[0]["t"]

@@ -34,7 +34,13 @@ def test_table_shows_the_median_run_and_the_range() -> None:
             "sim_wall_s": 0.5,
             "ratio_lockstep_over_sim": 2.8,
             "lockstep": _mode(
-                7.2, rtf_all=[6.9, 7.2, 7.5], msg_per_s=1400.0, kib_per_s=1600.0, msg_per_sim_s=212.0
+                7.2,
+                rtf_all=[6.9, 7.2, 7.5],
+                msg_per_s=1400.0,
+                kib_per_s=1600.0,
+                msg_per_sim_s=212.0,
+                cpu_ms_per_sim_s=231.0,
+                cpu_ms_per_sim_s_all=[229.6, 231.0, 244.4],
             ),
             "realtime": _mode(1.0),
         }
@@ -43,6 +49,34 @@ def test_table_shows_the_median_run_and_the_range() -> None:
     console.print(render_runtime_tables(rows, 10.0))
     text = console.export_text()
     assert "7.2× (6.9–7.5)" in text and "0 / 5000" in text and "5.0 / —" in text
+    assert "231 (230–244)" in text  # the CPU of all the run's processes per simulated second, ms
+
+
+def test_a_process_s_cpu_is_read_while_it_runs() -> None:
+    """The supervisor's reading of a child's CPU (/proc/<pid>/stat): a child that spins ≈ 0.3 s, then waits."""
+    import subprocess
+    import sys
+
+    from cic_swarm.supervisor import process_cpu_s
+
+    spin = "import sys, time\nt = time.process_time()\nwhile time.process_time() - t < 0.3: pass\nprint(flush=True)\nsys.stdin.read()"
+    child = subprocess.Popen([sys.executable, "-c", spin], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert child.stdout is not None and child.stdout.readline()  # it has spun
+        cpu = process_cpu_s(child.pid)
+        assert cpu is not None and 0.29 <= cpu < 10.0
+    finally:
+        child.kill()
+        child.wait()
+    assert process_cpu_s(child.pid) is None  # gone (and reaped)
+
+
+def test_the_bench_reports_the_median_cpu_of_the_runs_that_measured_it() -> None:
+    from cic_swarm.bench.runtime import _cpu_ms
+
+    runs = [{"runtime": {"processes_cpu_s": c}} for c in (3.0, 6.0, 4.5)] + [{"runtime": {}}]
+    assert _cpu_ms(runs, 30.0) == pytest.approx(150.0)
+    assert _cpu_ms([{"runtime": {}}], 30.0) is None
 
 
 def test_ring_scenarios_are_valid_and_the_paper_case_is_the_paper() -> None:

@@ -1,9 +1,10 @@
 """``cic-swarm bench runtime``: the in-process ``sim`` against the distributed runtime, in one run.
 
 For 3, 5 and 10 herders (CIC, one OS process each, over Zenoh on loopback): ``sim`` wall time, lockstep ``up``
-wall time, their ratio, the CPU of all of ``up``'s processes from the start to the end of the run per simulated
-second (which the machine's other load moves much less than the wall time), messages and bytes per second on the wire; then ``realtime`` mode: command latency
-and tick lateness (p50/p99), commands that missed their tick, rounds with a missing pair, gossip age.
+wall time, their ratio, the CPU of all of ``up``'s processes per simulated second from the run's start to its
+end (which the machine's other load moves much less than the wall time), messages and bytes per second on the
+wire; then ``realtime`` mode: command latency and tick lateness (p50/p99), commands that missed their tick,
+rounds with a missing pair, gossip age.
 """
 
 from __future__ import annotations
@@ -189,7 +190,8 @@ def _cell(
 
 def _cpu_ms(runs: list[dict[str, Any]], duration_s: float) -> float | None:
     """The median CPU of all of a run's processes from its start to its end (its summary's
-    ``runtime.processes_cpu_s``: without start-up and shutdown), ms per simulated second; None where not measured."""
+    ``runtime.processes_cpu_s``: without start-up and shutdown), ms per simulated second; None where not
+    measured."""
     cpu = _cpu_s(runs)
     return statistics.median(cpu) / duration_s * 1e3 if cpu else None
 

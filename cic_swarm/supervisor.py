@@ -371,7 +371,8 @@ class Supervisor:
 
     def _run_cpu(self, summary: dict[str, Any], cpu0: dict[int, float] | None) -> None:
         """``runtime.processes_cpu_s``: the CPU of all the children from the start to the world's "done" — if
-        the same processes ran throughout (a fault's kill or restart leaves it out)."""
+        the same processes ran throughout (a fault's kill or restart leaves it out, and so does a world that
+        had already exited when its "done" was read: a best-effort figure, for benchmarks)."""
         done = self.cpu_at_done
         if cpu0 is not None and done is not None and cpu0.keys() == done.keys():
             self.run_cpu_s = sum(done.values()) - sum(cpu0.values())

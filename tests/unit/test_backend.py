@@ -265,7 +265,9 @@ def test_fusion_value_off_the_cone_and_singular_fallbacks() -> None:
 def test_the_compiled_stack_check_equals_the_reference(seed: int, d: int, k: int, skew: float) -> None:
     """The priors' checks in one kernel: the same symmetrised stack, bit for bit, as fusion._as_stack."""
     S = random_fusion_problems(seed, d, k, 1)[0] if k > 1 else random_fusion_problems(seed, d, 2, 1)[0][:1]
-    S = S + skew * np.triu(np.ones((d, d)))  # within the symmetry tolerance: accepted and symmetrised
+    # within the symmetry tolerance (relative to each prior's scale: a small prior's absolute skew of 1e-9
+    # can exceed it, which both reject), so accepted and symmetrised
+    S = S + skew * np.abs(S).max(axis=(1, 2))[:, None, None] * np.triu(np.ones((d, d)))
     got = FAST.prior_stack(S)  # type: ignore[attr-defined]
     assert got is not None and np.array_equal(got, fusion._as_stack(S))  # type: ignore[attr-defined]
 

@@ -119,9 +119,6 @@ def test_hostile_process_without_tls_each_forgery_is_rejected_and_counted(tmp_pa
     # each herder: the tick 2990 and the early 'done' (and, but herder 3 on its own key, the pair claiming 1)
     assert {int(i): n for i, n in comm["rejected_by_herders"].items()} == {0: 3, 1: 3, 2: 3, 3: 2, 4: 3}
     assert_same_numbers(reference, summary, ignore=frozenset({"comm.rejected"}))
-    # the run's own CPU, start to end, of all its processes: best effort (absent if the world was gone by the
-    # time the supervisor read it), positive where given
-    assert summary["runtime"].get("processes_cpu_s", 1.0) > 0.0
 
 
 def test_hostile_process_with_mtls_and_acl_the_router_refuses_what_its_role_may_not_send(

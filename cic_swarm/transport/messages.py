@@ -695,9 +695,10 @@ class _ReaderSource:
                 self.fail(f"{name} < {scenario.even_from} or {name} % 2")
             self.fail(f"limits is not None and {name} != {self.size_of(sym)}(limits)")
 
-    def below(self, value: str, symbol: str | None, pad: str = "    ") -> None:
+    def below(self, value: str, symbol: str | None, pad: str = "    ", guard: str = "") -> None:
+        """An id (``value``) below the scenario size ``symbol``, when the limits are given (and ``guard``)."""
         if symbol is not None:
-            self.fail(f"limits is not None and {value} >= {self.size_of(symbol)}(limits)", pad)
+            self.fail(f"{guard}limits is not None and {value} >= {self.size_of(symbol)}(limits)", pad)
 
     def leaf(self, j: int, leaf: Any) -> bool:
         """Add the checks of leaf ``j`` (its raw value ``r{j}``, its value ``v{j}``); False if not compiled."""
@@ -732,8 +733,7 @@ class _ReaderSource:
         self.fail(f"{v} and (min({v}) < 0 or max({v}) >= {MAX_ENTITIES}) or len(set({v})) != len({v})")
         if leaf.length is not None:
             self.bind(leaf.length, f"len({v})")
-        if leaf.below is not None:  # (an empty list has no id to bound)
-            self.fail(f"{v} and limits is not None and max({v}) >= {self.size_of(leaf.below)}(limits)")
+        self.below(f"max({v})", leaf.below, guard=f"{v} and ")  # (an empty list has no id to bound)
 
     def sym(self, j: int, r: str, v: str, leaf: Any) -> None:
         n = f"n{j}"

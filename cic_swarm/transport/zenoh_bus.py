@@ -13,6 +13,11 @@ How the pitfalls of runtime.md §5 are handled here:
   counted; and neither offers ``recv`` with a timeout. Default (``indirect=True``) Python callbacks run on a
   helper thread that keeps the interpreter from exiting if the session is not closed; ``indirect=False``
   does not, and :meth:`ZenohBus.close` undeclares everything anyway.
+- **Zenoh's threads keep their Python thread state.** A callback on a thread Python did not start gets a
+  thread state from ``PyGILState_Ensure`` and pyo3 frees it again at ``PyGILState_Release``: one created
+  and destroyed per sample. The first callback on each Zenoh thread takes one more count of that state
+  (:func:`_adopt_thread`), so it lives as long as the thread: the receive threads' CPU per lockstep round
+  fell by ≈ 30 % (README, *Session 12*).
 - **The first publication can be lost** if sent before the subscriber's declaration has propagated:
   :meth:`ZenohBus.wait_matching` polls the publisher's ``matching_status.matching``. ``matching_status``
   returns a ``MatchingStatus`` object (the type stub says ``bool``): it is *always truthy*, so its truthiness
@@ -26,6 +31,7 @@ How the pitfalls of runtime.md §5 are handled here:
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import re
@@ -298,6 +304,20 @@ def _matching(publisher: zenoh.Publisher) -> bool:
     return bool(getattr(status, "matching", status is True))
 
 
+_ADOPTED: set[int] = set()
+"""Idents of the (Zenoh) threads whose Python thread state :func:`_adopt_thread` keeps."""
+
+
+def _adopt_thread() -> None:
+    """Keep this thread's Python thread state for the rest of the process (called under the GIL, in a
+    callback). ``PyGILState_Ensure`` on a thread that holds the GIL only counts one more use of its state;
+    that count is never given back, so pyo3's own ``PyGILState_Release`` after each callback no longer frees
+    the state, and the next callback reuses it instead of building a new one. (At the interpreter's
+    shutdown the states are freed like any thread's; pyo3 calls nothing on a finalized interpreter.)"""
+    ctypes.pythonapi.PyGILState_Ensure()
+    _ADOPTED.add(threading.get_ident())
+
+
 _init_zenoh_log: Callable[[], object] = zenoh.try_init_log_from_env  # (untyped in zenoh's stubs)
 
 
@@ -391,6 +411,8 @@ class ZenohBus:
         """Wrap a callback so that nothing ever propagates into Zenoh (which would print and swallow it)."""
 
         def callback(arg: Any) -> None:
+            if threading.get_ident() not in _ADOPTED:
+                _adopt_thread()
             try:
                 fn(arg)
             except Exception:

@@ -272,6 +272,40 @@ def test_large_message_round_trip(zenoh_pair: tuple[ZenohBus, ZenohBus]) -> None
     assert decode(payload, run=K.run, expect=Info, limits=Limits(m, n)) == info
 
 
+class _ThreadStateProbe:
+    """A sink that notes, for each sample, the thread it arrived on and whether a thread-local mark set by
+    an earlier sample on that thread is still there (it is only if the thread kept its Python state)."""
+
+    def __init__(self) -> None:
+        self.local = threading.local()
+        self.seen: list[tuple[int, bool]] = []
+        self.closed = False
+
+    def put(self, item: Received) -> None:
+        self.seen.append((threading.get_ident(), getattr(self.local, "mark", False)))
+        self.local.mark = True
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_zenoh_threads_keep_their_python_thread_state(zenoh_pair: tuple[ZenohBus, ZenohBus]) -> None:
+    # Without the adoption (zenoh_bus._adopt_thread) pyo3 gives every callback a new thread state, and the
+    # mark is gone at the next sample: every entry is (ident, False).
+    a, b = zenoh_pair
+    probe = _ThreadStateProbe()
+    b.subscribe(K.herders("cmd"), sink=probe)  # type: ignore[arg-type]  # (a Sink, not a Channel)
+    assert a.wait_matching(K.herder_cmd(1), DEADLINE_S)
+    for _ in range(40):
+        a.publish(K.herder_cmd(1), b"x", block=True)
+    assert wait_for(lambda: len(probe.seen) == 40)
+    main = threading.get_ident()
+    assert all(ident != main for ident, _ in probe.seen)  # (delivered on Zenoh's threads)
+    first = {ident: next(i for i, (t, _) in enumerate(probe.seen) if t == ident) for ident, _ in probe.seen}
+    later = [mark for i, (ident, mark) in enumerate(probe.seen) if i != first[ident]]
+    assert later and all(later)
+
+
 def test_roster_drops_closed_session_within_a_lease() -> None:
     port = free_port()
     with ZenohBus(seed_config(port)) as seed:

@@ -999,7 +999,12 @@ def bench_runtime(
         int | None, typer.Option(min=1, help="Evaders of the ring (default: as many as herders).")
     ] = None,
     core: Annotated[
-        str, typer.Option(help="Comma-separated \\[core] backends, one row each: fast, reference.")
+        str,
+        typer.Option(
+            help="Comma-separated \\[core] backends, one row each: fast, reference. With several, their runs "
+            "alternate (ABBA) and each later row gets its lockstep real-time factor over the first's, run by run "
+            "(e.g. --core reference,fast)."
+        ),
     ] = "fast",
 ) -> None:
     """sim vs lockstep `up` (wall time, ratio, messages and bytes per second) and realtime lateness, 3/5/10 herders."""
@@ -1012,6 +1017,8 @@ def bench_runtime(
         bad = [c for c in cores if c not in BACKENDS]
         if bad:
             raise ConfigError(f"--core: unknown backend {bad[0]!r}; one of {', '.join(BACKENDS)}")
+        if len(set(cores)) < len(cores):
+            raise ConfigError(f"--core: a backend is named twice in {core!r}")
         run_runtime_bench(counts, duration, console, repeat, secure, evaders=evaders, cores=cores)
         return 0
 

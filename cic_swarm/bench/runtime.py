@@ -79,53 +79,115 @@ def run_runtime_bench(
     the range over all runs. ``secure``: each run again over mutual TLS with access control (``up --secure``),
     right after its plain twin, so both see the same machine load. ``evaders``: the ring's evader count
     (default: as many as herders); ``cores``: the ``[core] backend`` of each row (several: one row per backend
-    and herder count, in that order)."""
+    and herder count). With several cores their runs alternate — one run of each core per repeat, the order
+    reversed every other repeat (ABBA) — so that each pair of runs sees the same machine, and each row after
+    the first gets ``paired``: its lockstep real-time factor over the first core's, repeat by repeat."""
     if repeat < 1:
         raise ValueError(f"repeat must be >= 1, got {repeat}")
     console = console or Console()
     rows: list[dict[str, Any]] = []
     variants = ("tcp", "tls") if secure else ("tcp",)
     with tempfile.TemporaryDirectory(prefix="cic-bench-") as tmp:
-        for n, core in ((n, c) for n in herder_counts for c in cores):
-            path = Path(tmp) / f"cic-{n}-{core}.toml"
-            path.write_text(cic_ring_scenario(n, duration_s, evaders, core=core))
-            sc = load_scenario(path)
-            console.print(f"[bold]{n} herders[/bold]: sim …")
-            sim = run_sim(loads_scenario(path.read_text(), path.name)).summary
-            certs = None
-            if secure:
-                from cic_swarm.security.certs import make_run_certs
-
-                certs = make_run_certs(Path(tmp) / f"certs-{n}", n, days=1.0).directory
-            by_variant: dict[str, dict[str, Any]] = {
-                v: {
-                    "herders": n,
-                    "evaders": sc.M,
-                    "core": core,
-                    "transport": v,
-                    "sim_wall_s": sim["wall_time_s"],
-                    "sim_rtf": sim["real_time_factor"],
-                }
-                for v in variants
-            }
-            for mode in ("lockstep", "realtime"):
-                # Timed without the traffic counter (a subscriber to every key, in this process, that would
-                # compete for the same 2 cores); the wire traffic comes from a second, counted lockstep run.
-                runs: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
-                for r in range(repeat):
-                    for v in variants:
-                        console.print(
-                            f"[bold]{n} herders[/bold]: up --mode {mode} over {v} ({r + 1}/{repeat}) …"
-                        )
-                        tls = certs if v == "tls" else None
-                        out = Path(tmp) / f"{n}-{core}-{mode}-{v}-{r}"
-                        runs[v].append(up_once(path, sc, out, mode, count_traffic=False, tls_dir=tls))
-                for v in variants:
-                    tls = certs if v == "tls" else None
-                    _cell(by_variant[v], mode, runs[v], sc, n, duration_s, sim, path, Path(tmp), console, tls)
-            rows += by_variant.values()
+        for n in herder_counts:
+            rows += _herder_count(n, duration_s, console, repeat, variants, evaders, cores, Path(tmp))
     console.print(render_runtime_tables(rows, duration_s))
+    for line in paired_lines(rows):
+        console.print(line)
     return rows
+
+
+def _herder_count(
+    n: int,
+    duration_s: float,
+    console: Console,
+    repeat: int,
+    variants: tuple[str, ...],
+    evaders: int | None,
+    cores: tuple[str, ...],
+    tmp: Path,
+) -> list[dict[str, Any]]:
+    """The rows of one herder count: one per core and variant, their runs alternated (see above)."""
+    paths, rows, certs = {}, {}, None
+    if "tls" in variants:
+        from cic_swarm.security.certs import make_run_certs
+
+        certs = make_run_certs(tmp / f"certs-{n}", n, days=1.0).directory
+    for core in cores:
+        path = paths[core] = tmp / f"cic-{n}-{core}.toml"
+        path.write_text(cic_ring_scenario(n, duration_s, evaders, core=core))
+        console.print(f"[bold]{n} herders[/bold], {core} core: sim …")
+        sim = run_sim(loads_scenario(path.read_text(), path.name)).summary
+        for v in variants:
+            rows[core, v] = {
+                "herders": n,
+                "evaders": load_scenario(path).M,
+                "core": core,
+                "transport": v,
+                "sim_wall_s": sim["wall_time_s"],
+                "sim_rtf": sim["real_time_factor"],
+                "_sim": sim,
+            }
+    for mode in ("lockstep", "realtime"):
+        # Timed without the traffic counter (a subscriber to every key, in this process, that would compete
+        # for the same 2 cores); the wire traffic comes from a second, counted lockstep run.
+        runs: dict[tuple[str, str], list[dict[str, Any]]] = {key: [] for key in rows}
+        for r in range(repeat):
+            for core in cores if r % 2 == 0 else cores[::-1]:
+                for v in variants:
+                    console.print(
+                        f"[bold]{n} herders[/bold]: up --mode {mode} over {v}, {core} core ({r + 1}/{repeat}) …"
+                    )
+                    out = tmp / f"{n}-{core}-{mode}-{v}-{r}"
+                    tls = certs if v == "tls" else None
+                    runs[core, v].append(
+                        up_once(
+                            paths[core],
+                            load_scenario(paths[core]),
+                            out,
+                            mode,
+                            count_traffic=False,
+                            tls_dir=tls,
+                        )
+                    )
+        for (core, v), row in rows.items():
+            if mode == "lockstep":
+                row["_runs"] = list(runs[core, v])  # (in run order, before _cell sorts them)
+            tls = certs if v == "tls" else None
+            sc = load_scenario(paths[core])
+            _cell(row, mode, runs[core, v], sc, n, duration_s, row["_sim"], paths[core], tmp, console, tls)
+    _pair(rows, cores, variants)
+    for row in rows.values():
+        del row["_sim"], row["_runs"]
+    return list(rows.values())
+
+
+def _pair(
+    rows: dict[tuple[str, str], dict[str, Any]], cores: tuple[str, ...], variants: tuple[str, ...]
+) -> None:
+    """Each later core's lockstep real-time factor over the first core's, run r against run r."""
+    for core in cores[1:]:
+        for v in variants:
+            mine, base = rows[core, v]["_runs"], rows[cores[0], v]["_runs"]
+            ratios = [a["real_time_factor"] / b["real_time_factor"] for a, b in zip(mine, base, strict=True)]
+            rows[core, v]["lockstep"]["paired"] = {
+                "over": cores[0],
+                "median": statistics.median(ratios),
+                "all": ratios,
+            }
+
+
+def paired_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per paired row: its lockstep real-time factor over the first core's, median and every pair."""
+    out = []
+    for r in rows:
+        p = r["lockstep"].get("paired")
+        if p:
+            each = ", ".join(f"{x:.2f}" for x in p["all"])
+            out.append(
+                f"{r['herders']} herders over {r.get('transport', 'tcp')}: lockstep real-time factor, {r['core']} "
+                f"core / {p['over']} core, run by run: median {p['median']:.2f}× ({each})"
+            )
+    return out
 
 
 def _cell(

@@ -130,3 +130,58 @@ def test_the_record_bench_table_shows_medians_cost_and_every_run() -> None:
     assert "+10.0%" in text and "3.00, 2.00 / 3.30, 2.20" in text and "10 wire + 4 derived" in text
     with pytest.raises(ValueError, match="pairs must be >= 1"):
         run_record_bench("paper-cic-5x5-inverse", 0)
+
+
+def _fake_summary(rtf: float) -> dict[str, object]:
+    keys = ("missed_commands", "missed_rounds", "command_latency_ms_p50", "command_latency_ms_p99")
+    keys += ("tick_lateness_ms_p50", "tick_lateness_ms_p99", "gossip_age_ms_p50", "gossip_age_ms_p99")
+    return {
+        "wall_time_s": 2.0 / rtf,
+        "real_time_factor": rtf,
+        "success": True,
+        "final_error_max_m": 0.1,
+        "runtime": {k: 0 for k in keys} | {"processes_cpu_s": 2.0 / rtf},
+        "traffic": {"messages": 100, "bytes": 1000},
+    }
+
+
+def test_several_cores_alternate_run_by_run_and_the_later_row_is_paired(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The two cores' runs go reference, fast, fast, reference, … (ABBA); the fast row's ``paired`` divides its
+    run r by the reference's run r — here the machine gets slower run after run, which the pairs cancel."""
+    import cic_swarm.bench.runtime as bench
+
+    order: list[tuple[str, str, bool]] = []
+    speed = iter(range(100, 0, -1))  # each run a little slower than the one before
+
+    def fake_up(path, sc, out, mode, *, count_traffic, tls_dir=None, record=None):  # type: ignore[no-untyped-def]
+        order.append((sc.core, mode, count_traffic))
+        return _fake_summary(next(speed) * (2.0 if sc.core == "fast" else 1.0) / 10.0)
+
+    monkeypatch.setattr(bench, "up_once", fake_up)
+    monkeypatch.setattr(bench, "run_sim", lambda sc: type("R", (), {"summary": _fake_summary(50.0)})())
+    console = Console(record=True, width=300)
+    rows = run_runtime_bench((5,), 2.0, console, repeat=4, cores=("reference", "fast"))
+    timed = [(core, mode) for core, mode, counted in order if not counted]
+    assert timed[:4] == [
+        ("reference", "lockstep"),
+        ("fast", "lockstep"),
+        ("fast", "lockstep"),
+        ("reference", "lockstep"),
+    ]
+    assert timed[8:12] == [
+        ("reference", "realtime"),
+        ("fast", "realtime"),
+        ("fast", "realtime"),
+        ("reference", "realtime"),
+    ]
+    ref, fast = rows
+    assert "paired" not in ref["lockstep"]
+    paired = fast["lockstep"]["paired"]
+    # run r of each core: reference speeds 100, 97, 96, 93; fast 99, 98, 95, 94 (×2)
+    assert paired["over"] == "reference"
+    assert paired["all"] == pytest.approx([2 * 99 / 100, 2 * 98 / 97, 2 * 95 / 96, 2 * 94 / 93])
+    assert paired["median"] == pytest.approx((2 * 99 / 100 + 2 * 98 / 97) / 2)  # (the middle two)
+    text = console.export_text()
+    assert "fast core / reference core, run by run: median 2.00× (1.98, 2.02, 1.98, 2.02)" in text

@@ -437,12 +437,16 @@ class ZenohBus:
 
     # -- Bus ----------------------------------------------------------------------------------------------
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
-        validate_key_expr(key, wildcards=False)
-        if not isinstance(payload, bytes | bytearray | memoryview):
-            raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
-        pub = self._publisher(key, block)
+        pub = self._publishers.get((key, block))  # (a declared publisher's key was checked when declared)
+        if pub is None:
+            validate_key_expr(key, wildcards=False)
+            pub = self._publisher(key, block)
+        if type(payload) is not bytes:
+            if not isinstance(payload, bytearray | memoryview):
+                raise TypeError(f"payload must be bytes, got {type(payload).__name__}")
+            payload = bytes(payload)
         try:
-            pub.put(bytes(payload))
+            pub.put(payload)
         except zenoh.ZError as exc:
             raise TransportError(f"publication on {key!r} failed: {_zerror(exc)}") from None
 

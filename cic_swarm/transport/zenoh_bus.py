@@ -411,9 +411,9 @@ class ZenohBus:
         """Wrap a callback so that nothing ever propagates into Zenoh (which would print and swallow it)."""
 
         def callback(arg: Any) -> None:
-            if threading.get_ident() not in _ADOPTED:
-                _adopt_thread()
             try:
+                if threading.get_ident() not in _ADOPTED:
+                    _adopt_thread()
                 fn(arg)
             except Exception:
                 self.callback_errors += 1

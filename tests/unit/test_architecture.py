@@ -821,6 +821,23 @@ def _guard_handlers_ok(t: ast.Try) -> bool:
     )
 
 
+def _is_adoption(stmt: ast.stmt) -> bool:
+    """``if <test>: _adopt_thread()`` — the one statement a guard may run before the callback, inside its
+    ``try``: the Zenoh thread keeps its Python thread state (zenoh_bus._adopt_thread: a C call under the GIL,
+    no wait); the test may call nothing but ``threading.get_ident``."""
+    return (
+        isinstance(stmt, ast.If)
+        and not stmt.orelse
+        and len(stmt.body) == 1
+        and ast.unparse(stmt.body[0]) == "_adopt_thread()"
+        and all(
+            ast.unparse(n.func) == "threading.get_ident"
+            for n in ast.walk(stmt.test)
+            if isinstance(n, ast.Call)
+        )
+    )
+
+
 def _check_guard(guard: ast.FunctionDef | ast.AsyncFunctionDef, bad: Callable[[int, str], None]) -> bool:
     params = {a.arg for a in guard.args.args} - {"self"}
     inner = [n for n in body_without_docstring(guard.body) if isinstance(n, ast.FunctionDef)]
@@ -829,7 +846,8 @@ def _check_guard(guard: ast.FunctionDef | ast.AsyncFunctionDef, bad: Callable[[i
         body = body_without_docstring(inner[0].body)
         if len(body) == 1 and isinstance(body[0], ast.Try):
             t = body[0]
-            call = t.body[0].value if len(t.body) == 1 and isinstance(t.body[0], ast.Expr) else None
+            calls = t.body[1:] if len(t.body) == 2 and _is_adoption(t.body[0]) else t.body
+            call = calls[0].value if len(calls) == 1 and isinstance(calls[0], ast.Expr) else None
             ok = (
                 isinstance(call, ast.Call)
                 and isinstance(call.func, ast.Name)
@@ -1669,6 +1687,21 @@ def test_zenoh_callback_checker_accepts_an_enqueueing_callback() -> None:
     report = check_zenoh_callbacks(_ZENOH_OK, ZENOH_MODULE)
     assert report.violations == []
     assert sorted(report.verified) == ["_guard", "inbox.close", "on_sample"]
+
+
+_ADOPTING = "            try:\n                if threading.get_ident() not in _ADOPTED:\n                    _adopt_thread()\n"
+
+
+def test_zenoh_callback_checker_accepts_the_thread_adoption_and_nothing_else_there() -> None:
+    ok = _ZENOH_OK.replace("            try:\n", _ADOPTING, 1)
+    assert check_zenoh_callbacks(ok, ZENOH_MODULE).violations == []
+    for other in (
+        _ADOPTING.replace("_adopt_thread()", "time.sleep(0.01)"),
+        _ADOPTING.replace("threading.get_ident()", "wait_for_it()"),
+        _ADOPTING + "                _adopt_thread()\n",
+    ):
+        report = check_zenoh_callbacks(_ZENOH_OK.replace("            try:\n", other, 1), ZENOH_MODULE)
+        assert [v.rule for v in report.violations] == ["zenoh-callbacks-only-enqueue"], other
 
 
 @pytest.mark.parametrize(

@@ -413,3 +413,54 @@ def test_inbox_direct() -> None:
     box.close()
     box.put(4)  # ignored once closed, never raises
     assert box.try_recv() is None and box.closed
+
+
+# -------------------------------------------------------------------------------------------------
+# the event stream of a process (EventInbox)
+# -------------------------------------------------------------------------------------------------
+def test_event_inbox_wakes_its_waiting_reader_from_another_thread() -> None:
+    from cic_swarm.transport.bus import EventInbox
+
+    inbox = EventInbox()
+    ch = inbox.channel("a")
+
+    def feed() -> None:
+        deadline = time.monotonic() + 10.0
+        while not inbox._waiting and time.monotonic() < deadline:  # the reader is in its wait
+            time.sleep(0.001)
+        ch.put("x")
+
+    t = threading.Thread(target=feed)
+    t0 = time.monotonic()
+    t.start()
+    got = inbox.next(30.0)
+    t.join(10.0)
+    assert got == (ch, "x") and time.monotonic() - t0 < 15.0  # woken, not timed out (generous bound)
+    assert ch.queued == 0 and ch.received == 1
+
+
+def test_event_inbox_close_wakes_its_reader_and_a_timeout_is_on_the_clock() -> None:
+    from cic_swarm.runtime.clock import VirtualClock
+    from cic_swarm.transport.bus import EventInbox
+
+    inbox = EventInbox()
+    t = threading.Timer(0.05, inbox.close)
+    t0 = time.monotonic()
+    t.start()
+    assert inbox.next(30.0) is None and time.monotonic() - t0 < 15.0
+    t.join(10.0)
+    clock = VirtualClock(5.0)
+    virtual = EventInbox(clock)
+    assert virtual.next(2.0) is None and clock.now() == 7.0  # nobody can ring: time jumps to the timeout
+
+
+def test_a_channel_s_flood_drops_its_own_oldest_not_another_s_events() -> None:
+    from cic_swarm.transport.bus import EventInbox
+
+    inbox = EventInbox()
+    a, b = inbox.channel("a", capacity=2), inbox.channel("b", capacity=2)
+    b.put("b1")
+    for x in ("a1", "a2", "a3"):
+        a.put(x)
+    assert [inbox.try_next() for _ in range(4)] == [(b, "b1"), (a, "a2"), (a, "a3"), None]
+    assert (a.dropped, b.dropped, inbox.dropped) == (1, 0, 1)

@@ -107,7 +107,7 @@ def _herder_count(
     tmp: Path,
 ) -> list[dict[str, Any]]:
     """The rows of one herder count: one per core and variant, their runs alternated (see above)."""
-    paths, rows, certs = {}, {}, None
+    paths, scs, rows, certs = {}, {}, {}, None
     if "tls" in variants:
         from cic_swarm.security.certs import make_run_certs
 
@@ -115,12 +115,13 @@ def _herder_count(
     for core in cores:
         path = paths[core] = tmp / f"cic-{n}-{core}.toml"
         path.write_text(cic_ring_scenario(n, duration_s, evaders, core=core))
+        scs[core] = load_scenario(path)
         console.print(f"[bold]{n} herders[/bold], {core} core: sim …")
         sim = run_sim(loads_scenario(path.read_text(), path.name)).summary
         for v in variants:
             rows[core, v] = {
                 "herders": n,
-                "evaders": load_scenario(path).M,
+                "evaders": scs[core].M,
                 "core": core,
                 "transport": v,
                 "sim_wall_s": sim["wall_time_s"],
@@ -139,22 +140,25 @@ def _herder_count(
                     )
                     out = tmp / f"{n}-{core}-{mode}-{v}-{r}"
                     tls = certs if v == "tls" else None
-                    runs[core, v].append(
-                        up_once(
-                            paths[core],
-                            load_scenario(paths[core]),
-                            out,
-                            mode,
-                            count_traffic=False,
-                            tls_dir=tls,
-                        )
-                    )
+                    run = up_once(paths[core], scs[core], out, mode, count_traffic=False, tls_dir=tls)
+                    runs[core, v].append(run)
         for (core, v), row in rows.items():
             if mode == "lockstep":
                 row["_runs"] = list(runs[core, v])  # (in run order, before _cell sorts them)
             tls = certs if v == "tls" else None
-            sc = load_scenario(paths[core])
-            _cell(row, mode, runs[core, v], sc, n, duration_s, row["_sim"], paths[core], tmp, console, tls)
+            _cell(
+                row,
+                mode,
+                runs[core, v],
+                scs[core],
+                n,
+                duration_s,
+                row["_sim"],
+                paths[core],
+                tmp,
+                console,
+                tls,
+            )
     _pair(rows, cores, variants)
     for row in rows.values():
         del row["_sim"], row["_runs"]

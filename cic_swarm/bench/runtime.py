@@ -107,7 +107,7 @@ def _herder_count(
     tmp: Path,
 ) -> list[dict[str, Any]]:
     """The rows of one herder count: one per core and variant, their runs alternated (see above)."""
-    paths, scs, rows, certs = {}, {}, {}, None
+    paths, scs, sims, rows, certs = {}, {}, {}, {}, None
     if "tls" in variants:
         from cic_swarm.security.certs import make_run_certs
 
@@ -117,7 +117,7 @@ def _herder_count(
         path.write_text(cic_ring_scenario(n, duration_s, evaders, core=core))
         scs[core] = load_scenario(path)
         console.print(f"[bold]{n} herders[/bold], {core} core: sim …")
-        sim = run_sim(loads_scenario(path.read_text(), path.name)).summary
+        sim = sims[core] = run_sim(loads_scenario(path.read_text(), path.name)).summary
         for v in variants:
             rows[core, v] = {
                 "herders": n,
@@ -126,8 +126,8 @@ def _herder_count(
                 "transport": v,
                 "sim_wall_s": sim["wall_time_s"],
                 "sim_rtf": sim["real_time_factor"],
-                "_sim": sim,
             }
+    lockstep: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for mode in ("lockstep", "realtime"):
         # Timed without the traffic counter (a subscriber to every key, in this process, that would compete
         # for the same 2 cores); the wire traffic comes from a second, counted lockstep run.
@@ -142,36 +142,28 @@ def _herder_count(
                     tls = certs if v == "tls" else None
                     run = up_once(paths[core], scs[core], out, mode, count_traffic=False, tls_dir=tls)
                     runs[core, v].append(run)
+        if mode == "lockstep":
+            lockstep = runs
         for (core, v), row in rows.items():
-            if mode == "lockstep":
-                row["_runs"] = list(runs[core, v])  # (in run order, before _cell sorts them)
             tls = certs if v == "tls" else None
             _cell(
-                row,
-                mode,
-                runs[core, v],
-                scs[core],
-                n,
-                duration_s,
-                row["_sim"],
-                paths[core],
-                tmp,
-                console,
-                tls,
+                row, mode, runs[core, v], scs[core], n, duration_s, sims[core], paths[core], tmp, console, tls
             )
-    _pair(rows, cores, variants)
-    for row in rows.values():
-        del row["_sim"], row["_runs"]
+    _pair(rows, lockstep, cores, variants)
     return list(rows.values())
 
 
 def _pair(
-    rows: dict[tuple[str, str], dict[str, Any]], cores: tuple[str, ...], variants: tuple[str, ...]
+    rows: dict[tuple[str, str], dict[str, Any]],
+    runs: dict[tuple[str, str], list[dict[str, Any]]],
+    cores: tuple[str, ...],
+    variants: tuple[str, ...],
 ) -> None:
-    """Each later core's lockstep real-time factor over the first core's, run r against run r."""
+    """Each later core's lockstep real-time factor over the first core's, run r against run r (``runs``: the
+    lockstep summaries of each core and variant, in run order)."""
     for core in cores[1:]:
         for v in variants:
-            mine, base = rows[core, v]["_runs"], rows[cores[0], v]["_runs"]
+            mine, base = runs[core, v], runs[cores[0], v]
             ratios = [a["real_time_factor"] / b["real_time_factor"] for a, b in zip(mine, base, strict=True)]
             rows[core, v]["lockstep"]["paired"] = {
                 "over": cores[0],
@@ -209,8 +201,8 @@ def _cell(
 ) -> None:
     """One mode's figures of one row, from its repeated runs (and a counted lockstep run for the traffic)."""
     key = "wall_time_s" if mode == "lockstep" else "missed_commands"
-    runs.sort(key=lambda x: x[key] if mode == "lockstep" else x["runtime"][key])
-    s = runs[len(runs) // 2]
+    ranked = sorted(runs, key=lambda x: x[key] if mode == "lockstep" else x["runtime"][key])
+    s = ranked[len(ranked) // 2]
     rt = s["runtime"]
     wall = s["wall_time_s"]
     row[mode] = {

@@ -9,7 +9,8 @@ clock, over the in-memory network) — one world step, one message count, one su
 Per step k the world records the truth; unless every live herder's command for k is already in (a
 ``Command`` carries a plan of the steps after its own), it publishes ``Tick`` (and, at round ticks, every
 live herder's ``Measurement``); it integrates with every live herder's command (a missing one reuses the
-last; lost herders stand still).
+last; lost herders stand still). It does not subscribe to the information pairs: it counts them from the
+round statuses (:meth:`World._count_pair`).
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ log = logging.getLogger("cic_swarm.world")
 TRUTH_EVERY_S = 0.1
 """How often the world publishes the truth on ``world/truth`` (simulated seconds; 10 Hz, like the rounds)."""
 
-_FROM_HERDERS: frozenset[type] = frozenset({Command, HerderStatus, Info})
+_FROM_HERDERS: frozenset[type] = frozenset({Command, HerderStatus})
 """The messages a herder sends the world: any of them shows it is alive (see ``lose_silent``)."""
 REJOIN_WAIT_S = 30.0
 """lockstep: how long the world waits, at a scenario's restart (or the end of its freeze), for that herder's
@@ -177,7 +178,7 @@ class World:
         self.k = self.plant.k  # the open step (the plant's, kept here as it moves: read for every message)
         self._still = (np.zeros(2),) * scenario.N  # every herder's u̇ until its command says otherwise
         self._responded: set[int] = set()  # herders whose command came since the last tick
-        self._heard: set[int] = set()  # herders any message (command, status, pair) came from since then
+        self._heard: set[int] = set()  # herders a command or a status came from since then
         self._last_msg: dict[int, Command] = {}  # each herder's last command (a duplicate is the same object)
         self._tick_sent = 0.0
         self._tick_now: Tick | None = None
@@ -185,9 +186,9 @@ class World:
         self._lacking: int | None = None  # a live herder complete() last found without a command
 
     def _init_faults(self, scenario: Scenario, endpoint: Endpoint) -> None:
-        """The scenario's fault model: the world's own fault layer (commands; it observes the pairs as sent),
-        the times it sends a status at (whoever does the process faults acts on it at once), and the
-        restarts and thaws it awaits back in lockstep."""
+        """The scenario's fault model: the world's own fault layer (commands; the pairs' fates it counts from
+        the statuses), the times it sends a status at (whoever does the process faults acts on it at once),
+        and the restarts and thaws it awaits back in lockstep."""
         self.link_faults = LinkFaults(scenario.seed, scenario.network, scenario.faults, scenario.dt_s)
         endpoint.inject_faults(self.link_faults, WORLD, ("cmd",))
         self._fault_times = sorted(
@@ -205,7 +206,6 @@ class World:
         return {
             Command: self._on_command,
             HerderStatus: self._on_status,
-            Info: self._on_info,
             Start: self._on_start,
             Stop: self._on_stop,
         }
@@ -367,24 +367,28 @@ class World:
 
     def _on_lost(self, lost: Lost) -> None:
         """A message the fault layer lost (simulated): a command's steps are marked lost — the world reuses
-        the herder's last command there instead of waiting for it; a pair is counted like a received one."""
+        the herder's last command there instead of waiting for it."""
         msg = lost.msg
-        if isinstance(msg, Info):
-            self._on_info(msg)
-        elif isinstance(msg, Command) and msg.herder in self.live:
+        if isinstance(msg, Command) and msg.herder in self.live:
             self.count.messages += 1  # (its loss is counted by this world's fault layer)
             plan = self.plans.setdefault(msg.herder, {})
             for j in range(max(msg.k, self.plant.k), msg.k + msg.steps):
                 plan.setdefault(j, None)
 
-    def _on_info(self, msg: Info) -> None:
-        """Information pairs are only validated and counted here, with what the fault layer does to each
+    def _count_pair(self, st: HerderStatus) -> None:
+        """Count the information pair of a round status's round.
+
+        The world does not subscribe to the pairs (only herders fuse them; at d = 110 each is 97 KiB): a
+        herder publishes its status of round k after its pair of round k, in every mode, and no other
+        status at a round tick — so one round status, one pair. With what the fault layer does to that pair
         on its way to every other live herder (the receivers' own fate function: the same counts)."""
+        if not self.is_round(st.k):
+            return
         self.count.messages += 1
         if self.link_faults.active:
             for i in self.live:
-                if i != msg.herder:
-                    self._count_fate("info", msg.herder, i, msg.k)
+                if i != st.herder:
+                    self._count_fate("info", st.herder, i, st.k)
 
     def _count_fate(self, family: str, sender: int, receiver: int, k: int) -> None:
         fate = self.link_faults.fate(family, sender, receiver, k)
@@ -423,6 +427,7 @@ class World:
         )
 
     def _on_status(self, st: HerderStatus) -> None:
+        self._count_pair(st)
         self.agent_rejected[st.herder] = max(self.agent_rejected.get(st.herder, 0), st.rejected)
         self.agent_missed_rounds[st.herder] = max(
             self.agent_missed_rounds.get(st.herder, 0), st.missed_rounds
@@ -748,12 +753,15 @@ def _percentiles(name: str, v: list[float]) -> dict[str, float | None]:
     return {f"{name}_p50": float(p50), f"{name}_p99": float(p99)}
 
 
-def subscribe(endpoint: Endpoint) -> None:
-    """The world's subscriptions (all into its one event stream)."""
+def subscribe(endpoint: Endpoint, *, pairs: bool = False) -> None:
+    """The world's subscriptions (all into its one event stream). The information pairs only with ``pairs``
+    (``up --record``: the world's recording is the run's), and then only recorded: the world counts the
+    pairs from the round statuses either way (:meth:`World._count_pair`)."""
     k = endpoint.keys
     endpoint.subscribe(k.herders("cmd"), Command, tag="cmd")
     endpoint.subscribe(k.herders("status"), HerderStatus, tag="status")
-    endpoint.subscribe(k.herders("info"), Info, capacity=INFO_CAPACITY, tag="info")
+    if pairs:
+        endpoint.subscribe(k.herders("info"), Info, capacity=INFO_CAPACITY, tag="info")
     endpoint.subscribe(k.ctl_all, Start, Stop, tag="ctl")
     endpoint.subscribe_liveliness(k.alive_herders, history=True)
 
@@ -777,7 +785,7 @@ def run_world(
         ep.tap = tap
         world = World(config, sc, ep)
         try:
-            subscribe(ep)
+            subscribe(ep, pairs=tap is not None)
             k = ep.keys
             with bus.declare_queryable(k.world_scenario, lambda _q: doc), bus.declare_token(k.alive_world):
                 log.info("serving scenario %s (%d × %d) on run %s", sc.name, sc.N, sc.M, config.run)

@@ -66,12 +66,13 @@ def test_forged_cmd_pair_stop_and_tick_are_rejected_and_counted_and_change_nothi
     attacked = run_distributed(toml, sc.N, side=hostile, stop=stop)
     assert len(sent) == 4
     comm = attacked["comm"]
-    # the world: the command and the pair on herder 3's keys claiming herder 1, and a 'done' it did not send
-    assert comm["rejected_reasons"] == {"identity": 2, "implausible": 1}
+    # the world: the command on herder 3's key claiming herder 1, and a 'done' it did not send (it does not
+    # subscribe to the pairs: the forged pair is the herders' to reject)
+    assert comm["rejected_reasons"] == {"identity": 1, "implausible": 1}
     # every herder: the tick far ahead and the early 'done'; all but herder 3 (which drops its own key
     # undecoded) the pair claiming herder 1
     assert comm["rejected_by_herders"] == {0: 3, 1: 3, 2: 3, 3: 2, 4: 3}
-    assert comm["rejected"] == 3 + 14
+    assert comm["rejected"] == 2 + 14
     assert clean["comm"]["rejected"] == 0
     assert_same_numbers(clean, attacked, ignore=frozenset({"comm.rejected"}))
     # (without the checks, the same four messages end the herders at t = 0.5 s and the run fails)

@@ -12,6 +12,7 @@ from cic_swarm.agent.main import AgentConfig, run_agent
 from cic_swarm.scenario import loads_scenario, scenario_text
 from cic_swarm.sim import run_sim
 from cic_swarm.transport.bus import InMemoryNetwork
+from cic_swarm.transport.keys import Keys
 from cic_swarm.world.main import WorldConfig, run_world
 
 TIMING = {
@@ -142,3 +143,28 @@ def test_centroid_control_on_estimates_over_memory_bus_reproduces_sim() -> None:
     assert distributed["runtime"]["missed_commands"] == 0
     assert [e["event"] for e in reference["events"]] == ["split"]  # the split came within the run
     assert_same_numbers(reference, distributed)
+
+
+def test_the_world_hears_no_pair_yet_counts_every_one() -> None:
+    """The world does not subscribe to the information pairs (only herders fuse them) and counts each from its
+    herder's round status: comm.messages is still every tick, measurement, command and pair sent."""
+    toml = short("paper-cic-5x5-inverse", 2.0)
+    sc = loads_scenario(toml, "pairs")
+    keys = Keys("t1")
+    sent: dict[str, int] = {"tick": 0, "meas": 0, "cmd": 0, "info": 0}
+    receivers: list[tuple[str, ...]] = []
+    stop = threading.Event()
+
+    def monitor(net: InMemoryNetwork) -> None:  # counts every sample of the counted families
+        with net.bus("monitor") as b, b.subscribe(keys.all) as sub:
+            while not stop.is_set() or len(sub):
+                got = sub.recv(0.05)
+                if got is not None and (family := got[0].rsplit("/", 1)[-1]) in sent:
+                    sent[family] += 1
+                    if family == "info" and not receivers:  # who a pair reaches, while the run is on
+                        receivers.append(net._route(keys.herder_info(0)).receivers)
+
+    summary = run_distributed(toml, sc.N, side=monitor, stop=stop)
+    assert sorted(receivers[0]) == [f"herder{i}" for i in range(sc.N)] + ["monitor"]  # not the world
+    assert sent["info"] == sent["meas"] > 0  # a pair from each herder measured in a round
+    assert summary["comm"]["messages"] == sum(sent.values())

@@ -114,8 +114,9 @@ def test_hostile_process_without_tls_each_forgery_is_rejected_and_counted(tmp_pa
     summary, sent, reference = hostile_up(tmp_path, None)
     assert len(sent) == 5
     comm = summary["comm"]
-    # the world: two on herder 3's keys claiming herder 1, one on herder 1's claiming 3; a 'done' it never sent
-    assert comm["rejected_reasons"] == {"identity": 3, "implausible": 1}
+    # the world: the command on herder 3's key claiming herder 1, the one on herder 1's claiming 3, and a 'done'
+    # it never sent (the forged pair it does not hear: it does not subscribe to the pairs)
+    assert comm["rejected_reasons"] == {"identity": 2, "implausible": 1}
     # each herder: the tick 2990 and the early 'done' (and, but herder 3 on its own key, the pair claiming 1)
     assert {int(i): n for i, n in comm["rejected_by_herders"].items()} == {0: 3, 1: 3, 2: 3, 3: 2, 4: 3}
     assert_same_numbers(reference, summary, ignore=frozenset({"comm.rejected"}))

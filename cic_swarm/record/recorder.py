@@ -224,10 +224,11 @@ def close_sim_recorder(tap: Tap, sub: Subscription[Any], clock: Clock, summary: 
 class ProcessRecorder:
     """Records what one process sends and receives, from inside it (:attr:`Endpoint.tap
     <cic_swarm.runtime.endpoint.Endpoint.tap>`): ``up --record`` records the world's traffic, which is the
-    whole run's — the world hears every command and status (and, recording, every pair: it subscribes to them
-    then) and sends everything else — at no cost to the network (a recorder of its own is one more receiver of every message: every publisher sends each
-    message once more). What the world does not subscribe to (a forged measurement to a herder) is not in
-    it; ``cic-swarm record`` hears everything. Log time = when the world received (or sent) it."""
+    whole run's — the world hears every command and status (and, recording, every pair: it subscribes to
+    them then) and sends everything else — at no cost to the network (a recorder of its own is one more
+    receiver of every message: every publisher sends each message once more). What the world does not
+    subscribe to (a forged measurement to a herder) is not in it; ``cic-swarm record`` hears everything.
+    Log time = when the world received (or sent) it."""
 
     def __init__(self, path: Path, run: str, scenario_toml: str, clock: Clock, source: str = "world") -> None:
         self.clock = clock

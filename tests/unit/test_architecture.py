@@ -1448,11 +1448,11 @@ VIOLATING: dict[Checker, list[tuple[str, str]]] = {
     ],
     check_time_injected: [
         ("cic_swarm/agent/main.py", "import time\nt = time.monotonic()  # <-"),
-        ("cic_swarm/world/main.py", "import time as _t\n_t.sleep(0.1)  # <-"),
+        ("cic_swarm/world/main.py", "import time as _t\n_t.sleep(dt)  # <-"),
         ("cic_swarm/sim.py", "from time import perf_counter  # <-"),
         ("cic_swarm/cli.py", "import time\ndef f(clock=time.time):  # <-\n    pass"),
         ("cic_swarm/monitor.py", "from datetime import datetime\nnow = datetime.now()  # <-"),
-        ("cic_swarm/bench_like.py", "import time\ntime.sleep(1)  # <-"),  # not under bench/
+        ("cic_swarm/bench_like.py", "import time\ntime.sleep(dt)  # <-"),  # not under bench/
     ],
     check_randomness_injected: [
         ("cic_swarm/world/plant.py", "import random  # <-"),
@@ -1696,7 +1696,7 @@ def test_zenoh_callback_checker_accepts_the_thread_adoption_and_nothing_else_the
     ok = _ZENOH_OK.replace("            try:\n", _ADOPTING, 1)
     assert check_zenoh_callbacks(ok, ZENOH_MODULE).violations == []
     for other in (
-        _ADOPTING.replace("_adopt_thread()", "time.sleep(0.01)"),
+        _ADOPTING.replace("_adopt_thread()", "time.sleep(dt)"),
         _ADOPTING.replace("threading.get_ident()", "wait_for_it()"),
         _ADOPTING + "                _adopt_thread()\n",
     ):
@@ -1710,7 +1710,7 @@ def test_zenoh_callback_checker_accepts_the_thread_adoption_and_nothing_else_the
         # the callback does more than put: it waits
         (
             "            inbox.put((str(sample.key_expr), sample.payload.to_bytes()))\n",
-            "            inbox.put((str(sample.key_expr), sample.payload.to_bytes()))\n            time.sleep(0.01)\n",
+            "            inbox.put((str(sample.key_expr), sample.payload.to_bytes()))\n            time.sleep(dt)\n",
         ),
         # the callback runs logic (a handler and a reply) on Zenoh's thread
         (

@@ -4,8 +4,8 @@
 estimator, no IC. Each process only reads a payload's round number and answers when its round is complete.
 
 The rounds per second it reaches, times the 0.1 simulated s of a round, bound the real-time factor of any
-runtime on this transport, machine and pattern, and the CPU of all processes per round is what the messages
-alone cost. Two patterns, alternated run by run (``--repeat``):
+runtime on this transport, machine and pattern, and the CPU of the world and the herders per round (the router only relays discovery: the peers talk
+directly) is what the messages alone cost. Two patterns, alternated run by run (``--repeat``):
 
 - ``split`` (today's wire): the world publishes the tick and five measurements; each herder, with both, its
   information pair; with the four others' pairs, its command and its status; the world, with the five
@@ -42,6 +42,8 @@ from cic_swarm.transport.zenoh_bus import BusConfig, ZenohBus, loopback_endpoint
 N = 5
 P = "bench/floor"
 HEAD = struct.Struct("<q")
+ENVELOPE = 60
+"""Bytes of a message's envelope (version, type, run id, keys) that a merged message carries once, not twice."""
 
 
 def sizes() -> dict[str, int]:
@@ -105,7 +107,7 @@ def world(endpoint: str, pattern: str, rounds: int, warm: int) -> None:
                 for i in range(N):
                     bus.publish(f"{P}/h/{i}/meas", _payload(k, sz["meas"]))
             else:
-                bus.publish(f"{P}/tick", _payload(k, sz["tick"] + N * (sz["meas"] - 60)))
+                bus.publish(f"{P}/tick", _payload(k, sz["tick"] + N * (sz["meas"] - ENVELOPE)))
             got = 0
             while got < wanted:
                 ev = inbox.next(10.0)
@@ -125,7 +127,7 @@ def herder(endpoint: str, pattern: str, i: int, rounds: int, warm: int) -> None:
         bus.subscribe(f"{P}/h/*/info", sink=inbox.channel("info"))
         print("ready", flush=True)
         need_world = 2 if pattern == "split" else 1
-        cmd_bytes = sz["cmd"] + (0 if pattern == "split" else sz["status"] - 60)
+        cmd_bytes = sz["cmd"] + (0 if pattern == "split" else sz["status"] - ENVELOPE)
         world_msgs: dict[int, int] = {}
         pairs: dict[int, int] = {}
         c0, k, sent = 0.0, 0, -1  # sent: the last round whose pair is out
@@ -175,7 +177,7 @@ def _ready(p: subprocess.Popen[str], what: str) -> None:
 
 
 def run(pattern: str, rounds: int, warm: int) -> tuple[float, float]:
-    """Rounds per second and CPU of all processes per round (ms) of one run."""
+    """Rounds per second and CPU of the world and the herders per round (ms) of one run."""
     endpoint = loopback_endpoint()
     procs = [_child("router", endpoint)]
     try:

@@ -5,6 +5,12 @@ wall time, their ratio, the CPU of all of ``up``'s processes per simulated secon
 end (which the machine's other load moves much less than the wall time), messages and bytes per second on the
 wire; then ``realtime`` mode: command latency and tick lateness (p50/p99), commands that missed their tick,
 rounds with a missing pair, gossip age.
+
+With several cores (``--core reference,fast``) each later row is paired with the first, run by run, and gets
+an estimate of the most its ratio could be on this machine: both rows pay the same distributed runtime, so
+the ratio of their lockstep CPU is at most the first row's CPU over what the later row spends outside its
+in-process ``sim`` (its lockstep CPU less its ``sim`` CPU, per simulated second) — the ratio if the later
+core's whole ``sim`` cost nothing. A ceiling below the goal says the runtime, not the core, bounds the ratio.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 import math
 import statistics
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +27,15 @@ from rich.table import Table
 
 from cic_swarm.scenario import Scenario, load_scenario, loads_scenario, scenario_text
 from cic_swarm.sim import run_sim
+
+
+def ready_core(sc: Scenario) -> None:
+    """The scenario's compiled kernels loaded (compiled on a cold cache) before ``sim`` is timed, as ``cic-swarm
+    sim`` and ``up`` do before their runs: the timed ``sim`` is the run, not numba's compile."""
+    from cic_swarm.corecache import ready
+    from cic_swarm.supervisor import compile_spawner
+
+    ready(sc, compile_spawner())
 
 
 def cic_ring_scenario(
@@ -117,7 +133,10 @@ def _herder_count(
         path.write_text(cic_ring_scenario(n, duration_s, evaders, core=core))
         scs[core] = load_scenario(path)
         console.print(f"[bold]{n} herders[/bold], {core} core: sim …")
+        ready_core(scs[core])
+        cpu0 = time.process_time()
         sim = sims[core] = run_sim(loads_scenario(path.read_text(), path.name)).summary
+        sim_cpu_ms = (time.process_time() - cpu0) / duration_s * 1e3
         for v in variants:
             rows[core, v] = {
                 "herders": n,
@@ -126,6 +145,7 @@ def _herder_count(
                 "transport": v,
                 "sim_wall_s": sim["wall_time_s"],
                 "sim_rtf": sim["real_time_factor"],
+                "sim_cpu_ms_per_sim_s": sim_cpu_ms,
             }
     lockstep: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for mode in ("lockstep", "realtime"):
@@ -160,15 +180,26 @@ def _pair(
     variants: tuple[str, ...],
 ) -> None:
     """Each later core's lockstep real-time factor over the first core's, run r against run r (``runs``: the
-    lockstep summaries of each core and variant, in run order)."""
+    lockstep summaries of each core and variant, in run order), with the ratio of their median lockstep CPU
+    and its ceiling on this machine (see the module docstring; None where the CPU was not measured)."""
     for core in cores[1:]:
         for v in variants:
             mine, base = runs[core, v], runs[cores[0], v]
             ratios = [a["real_time_factor"] / b["real_time_factor"] for a, b in zip(mine, base, strict=True)]
-            rows[core, v]["lockstep"]["paired"] = {
+            row, first = rows[core, v], rows[cores[0], v]
+            cpu, cpu_first = (
+                row["lockstep"].get("cpu_ms_per_sim_s"),
+                first["lockstep"].get("cpu_ms_per_sim_s"),
+            )
+            measured = cpu is not None and cpu_first is not None
+            runtime = cpu - row["sim_cpu_ms_per_sim_s"] if measured else None
+            row["lockstep"]["paired"] = {
                 "over": cores[0],
                 "median": statistics.median(ratios),
                 "all": ratios,
+                "cpu_ratio": cpu_first / cpu if measured and cpu > 0 else None,
+                "runtime_cpu_ms_per_sim_s": runtime,
+                "ceiling": cpu_first / runtime if measured and runtime is not None and runtime > 0 else None,
             }
 
 
@@ -179,10 +210,17 @@ def paired_lines(rows: list[dict[str, Any]]) -> list[str]:
         p = r["lockstep"].get("paired")
         if p:
             each = ", ".join(f"{x:.2f}" for x in p["all"])
-            out.append(
+            line = (
                 f"{r['herders']} herders over {r.get('transport', 'tcp')}: lockstep real-time factor, {r['core']} "
                 f"core / {p['over']} core, run by run: median {p['median']:.2f}× ({each})"
             )
+            if p.get("ceiling") is not None:
+                line += (
+                    f"; lockstep CPU {p['over']} / {r['core']} {p['cpu_ratio']:.2f}×, at most "
+                    f"{p['ceiling']:.2f}× on this machine with a free {r['core']} core (the runtime's own "
+                    f"{p['runtime_cpu_ms_per_sim_s']:.0f} ms per simulated s: lockstep CPU less sim CPU)"
+                )
+            out.append(line)
     return out
 
 

@@ -159,8 +159,15 @@ def test_several_cores_alternate_run_by_run_and_the_later_row_is_paired(
         order.append((sc.core, mode, count_traffic))
         return _fake_summary(next(speed) * (2.0 if sc.core == "fast" else 1.0) / 10.0)
 
+    readied: list[str] = []
+
+    def fake_sim(sc):  # type: ignore[no-untyped-def]
+        assert readied[-1:] == [sc.core]  # its kernels loaded before it is timed
+        return type("R", (), {"summary": _fake_summary(50.0)})()
+
     monkeypatch.setattr(bench, "up_once", fake_up)
-    monkeypatch.setattr(bench, "run_sim", lambda sc: type("R", (), {"summary": _fake_summary(50.0)})())
+    monkeypatch.setattr(bench, "ready_core", lambda sc: readied.append(sc.core))
+    monkeypatch.setattr(bench, "run_sim", fake_sim)
     console = Console(record=True, width=300)
     rows = run_runtime_bench((5,), 2.0, console, repeat=4, cores=("reference", "fast"))
     timed = [(core, mode) for core, mode, counted in order if not counted]
@@ -183,5 +190,37 @@ def test_several_cores_alternate_run_by_run_and_the_later_row_is_paired(
     assert paired["over"] == "reference"
     assert paired["all"] == pytest.approx([2 * 99 / 100, 2 * 98 / 97, 2 * 95 / 96, 2 * 94 / 93])
     assert paired["median"] == pytest.approx((2 * 99 / 100 + 2 * 98 / 97) / 2)  # (the middle two)
+    assert readied == ["reference", "fast"]
     text = console.export_text()
     assert "fast core / reference core, run by run: median 2.00× (1.98, 2.02, 1.98, 2.02)" in text
+    assert paired["cpu_ratio"] == pytest.approx(
+        ref["lockstep"]["cpu_ms_per_sim_s"] / fast["lockstep"]["cpu_ms_per_sim_s"]
+    )
+
+
+def test_the_paired_row_s_ceiling_is_the_first_row_s_cpu_over_the_runtime_s_own() -> None:
+    """Lockstep CPU 300 (reference) and 150 ms per simulated s (fast), the fast sim 30: the runtime's own is 120,
+    so even a free fast core would give at most 300 / 120 = 2.5×."""
+    from cic_swarm.bench.runtime import _pair, paired_lines
+
+    def row(core: str, cpu: float | None, sim_cpu: float) -> dict[str, object]:
+        return {
+            "herders": 5,
+            "core": core,
+            "transport": "tcp",
+            "sim_cpu_ms_per_sim_s": sim_cpu,
+            "lockstep": {"cpu_ms_per_sim_s": cpu},
+        }
+
+    runs = {("reference", "tcp"): [_fake_summary(5.0)], ("fast", "tcp"): [_fake_summary(10.0)]}
+    rows = {("reference", "tcp"): row("reference", 300.0, 100.0), ("fast", "tcp"): row("fast", 150.0, 30.0)}
+    _pair(rows, runs, ("reference", "fast"), ("tcp",))  # type: ignore[arg-type]
+    p = rows["fast", "tcp"]["lockstep"]["paired"]  # type: ignore[index]
+    assert (p["median"], p["cpu_ratio"], p["runtime_cpu_ms_per_sim_s"]) == pytest.approx((2.0, 2.0, 120.0))
+    assert p["ceiling"] == pytest.approx(2.5)
+    (line,) = paired_lines(list(rows.values()))
+    assert "median 2.00× (2.00); lockstep CPU reference / fast 2.00×, at most 2.50× on this machine" in line
+    rows["fast", "tcp"]["lockstep"] = {"cpu_ms_per_sim_s": None}
+    _pair(rows, runs, ("reference", "fast"), ("tcp",))  # type: ignore[arg-type]
+    assert rows["fast", "tcp"]["lockstep"]["paired"]["ceiling"] is None  # type: ignore[index]
+    assert "at most" not in paired_lines(list(rows.values()))[0]

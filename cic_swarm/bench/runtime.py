@@ -8,9 +8,11 @@ rounds with a missing pair, gossip age.
 
 With several cores (``--core reference,fast``) each later row is paired with the first, run by run, and gets
 an estimate of the most its ratio could be on this machine: both rows pay the same distributed runtime, so
-the ratio of their lockstep CPU is at most the first row's CPU over what the later row spends outside its
-in-process ``sim`` (its lockstep CPU less its ``sim`` CPU, per simulated second) — the ratio if the later
-core's whole ``sim`` cost nothing. A ceiling below the goal says the runtime, not the core, bounds the ratio.
+with the later core free the ratio of their lockstep CPU would be the first row's CPU over what the later row
+spends outside its in-process ``sim`` (its lockstep CPU less its ``sim`` CPU, per simulated second). The
+estimate charges the later core only its ``sim`` CPU; among the run's processes a core costs more than in
+``sim`` (cold caches), so the true ceiling is somewhat higher. A ceiling near or below the goal says the
+runtime, not the core, bounds the ratio.
 """
 
 from __future__ import annotations
@@ -216,8 +218,8 @@ def paired_lines(rows: list[dict[str, Any]]) -> list[str]:
             )
             if p.get("ceiling") is not None:
                 line += (
-                    f"; lockstep CPU {p['over']} / {r['core']} {p['cpu_ratio']:.2f}×, at most "
-                    f"{p['ceiling']:.2f}× on this machine with a free {r['core']} core (the runtime's own "
+                    f"; lockstep CPU {p['over']} / {r['core']} {p['cpu_ratio']:.2f}×; with a free {r['core']} core "
+                    f"≈ {p['ceiling']:.2f}× on this machine (the runtime's own "
                     f"{p['runtime_cpu_ms_per_sim_s']:.0f} ms per simulated s: lockstep CPU less sim CPU)"
                 )
             out.append(line)

@@ -200,7 +200,7 @@ def test_several_cores_alternate_run_by_run_and_the_later_row_is_paired(
 
 def test_the_paired_row_s_ceiling_is_the_first_row_s_cpu_over_the_runtime_s_own() -> None:
     """Lockstep CPU 300 (reference) and 150 ms per simulated s (fast), the fast sim 30: the runtime's own is 120,
-    so even a free fast core would give at most 300 / 120 = 2.5×."""
+    so a free fast core would give ≈ 300 / 120 = 2.5×."""
     from cic_swarm.bench.runtime import _pair, paired_lines
 
     def row(core: str, cpu: float | None, sim_cpu: float) -> dict[str, object]:
@@ -219,8 +219,11 @@ def test_the_paired_row_s_ceiling_is_the_first_row_s_cpu_over_the_runtime_s_own(
     assert (p["median"], p["cpu_ratio"], p["runtime_cpu_ms_per_sim_s"]) == pytest.approx((2.0, 2.0, 120.0))
     assert p["ceiling"] == pytest.approx(2.5)
     (line,) = paired_lines(list(rows.values()))
-    assert "median 2.00× (2.00); lockstep CPU reference / fast 2.00×, at most 2.50× on this machine" in line
+    assert (
+        "median 2.00× (2.00); lockstep CPU reference / fast 2.00×; with a free fast core ≈ 2.50× on this machine"
+        in line
+    )
     rows["fast", "tcp"]["lockstep"] = {"cpu_ms_per_sim_s": None}
     _pair(rows, runs, ("reference", "fast"), ("tcp",))  # type: ignore[arg-type]
     assert rows["fast", "tcp"]["lockstep"]["paired"]["ceiling"] is None  # type: ignore[index]
-    assert "at most" not in paired_lines(list(rows.values()))[0]
+    assert "free" not in paired_lines(list(rows.values()))[0]

@@ -29,7 +29,11 @@ HERE = Path(__file__).resolve().parent.parent
 def _up(tree: Path, out: Path, extra: list[str]) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
     cmd = [sys.executable, "-m", "cic_swarm.cli", "up", "-q", "--mode", "lockstep", "-o", str(out), *extra]
-    subprocess.run(cmd, env=env, cwd=tree, check=True, timeout=1800, capture_output=True)
+    done = subprocess.run(cmd, env=env, cwd=tree, timeout=1800, capture_output=True, text=True)
+    if not (out / "summary.json").exists():  # (a run that fails its verdict still writes one: it counts)
+        raise SystemExit(
+            f"`up` from {tree} wrote no summary (exit {done.returncode}):\n{done.stderr[-2000:]}"
+        )
     s = json.loads((out / "summary.json").read_text())
     return {"rtf": s["real_time_factor"], "error": s["final_error_max_m"]}
 

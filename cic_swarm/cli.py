@@ -1002,7 +1002,8 @@ def bench_runtime(
         str,
         typer.Option(
             help="Comma-separated \\[core] backends, one row each: fast, reference. With several, their runs "
-            "alternate (ABBA) and each later row gets its lockstep real-time factor over the first's, run by run "
+            "alternate (ABBA) and each later row gets its lockstep real-time factor over the first's, run by run, "
+            "with the ratio of their CPU and its ceiling on this machine were the later core free "
             "(e.g. --core reference,fast)."
         ),
     ] = "fast",

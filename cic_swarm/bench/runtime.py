@@ -201,7 +201,7 @@ def _pair(
                 "all": ratios,
                 "cpu_ratio": cpu_first / cpu if measured and cpu > 0 else None,
                 "runtime_cpu_ms_per_sim_s": runtime,
-                "ceiling": cpu_first / runtime if measured and runtime is not None and runtime > 0 else None,
+                "ceiling": cpu_first / runtime if runtime is not None and runtime > 0 else None,
             }
 
 
